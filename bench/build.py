@@ -123,7 +123,28 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     return RunConfig(spec, meth, int(seed), prof, enc, cond, logging)
 
 
+#: Frozen encoders built in this process, by everything their build depends on: runs of a sweep worker
+#: share one instance (and its traces, encoders/tracing.py) instead of rebuilding it per run.
+_FROZEN_ENCODERS: dict[str, Any] = {}
+
+
 def build_encoder(cfg: RunConfig):
+    if cfg.method.finetune == "none":
+        from bench.io import stable_hash
+
+        key = stable_hash({"encoder": cfg.encoder.cache_key(), "class": type(cfg.encoder).__name__,
+                           "model_size": cfg.profile.model_size, "seed": FROZEN_ENCODER_SEED})
+        cached = _FROZEN_ENCODERS.get(key)
+        if cached is None:
+            cached = _build_encoder(cfg)
+            if not any(p.requires_grad for p in cached.parameters()):
+                _FROZEN_ENCODERS.clear()  # one at a time: a sweep worker's next group usually needs another
+                _FROZEN_ENCODERS[key] = cached
+        return cached
+    return _build_encoder(cfg)
+
+
+def _build_encoder(cfg: RunConfig):
     encoder = cfg.encoder.build(cfg.profile.model_size, seed=FROZEN_ENCODER_SEED)
     if cfg.method.finetune != "none":
         # Fine-tuning rows (Table 3): unfreeze or insert the trained parts; their init follows the run seed.

@@ -2,14 +2,16 @@
 
 Values are keyed by a hash of everything they depend on (the caller builds the key dict), stored as
 ``.npy`` (frames, uint8) or ``.pt`` (tensors), written atomically.  ``ORCA_CACHE`` moves the cache;
-deleting it is always safe.
+deleting it is always safe.  Computing an entry holds an advisory lock on it, so sweep workers that
+need the same frames or features at once compute them once: the others wait, then read.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -32,30 +34,50 @@ class DiskCache:
         return self.dir / f"{stable_hash(key, 24)}{suffix}"
 
     def get_or_compute_array(self, key: dict[str, Any], compute: Callable[[], np.ndarray]) -> np.ndarray:
-        path = self.path(key, ".npy")
-        if path.exists():
-            self.hits += 1
-            return np.load(path, allow_pickle=False)
-        self.misses += 1
-        value = np.ascontiguousarray(compute())
-        with atomic_path(path) as tmp:
+        def save(value, tmp):
             with open(tmp, "wb") as f:
                 np.save(f, value, allow_pickle=False)
-        self._write_key(path, key)
-        return value
+
+        return self._get_or_compute(key, ".npy", lambda p: np.load(p, allow_pickle=False),
+                                    lambda: np.ascontiguousarray(compute()), save)
 
     def get_or_compute_tensor(self, key: dict[str, Any], compute: Callable[[], torch.Tensor]) -> torch.Tensor:
-        path = self.path(key, ".pt")
+        return self._get_or_compute(key, ".pt", lambda p: torch.load(p, map_location="cpu", weights_only=True),
+                                    lambda: compute().detach().cpu().contiguous(), lambda v, tmp: torch.save(v, tmp))
+
+    def _get_or_compute(self, key, suffix, load, compute, save):
+        path = self.path(key, suffix)
         if path.exists():
             self.hits += 1
-            return torch.load(path, map_location="cpu", weights_only=True)
-        self.misses += 1
-        value = compute().detach().cpu().contiguous()
-        with atomic_path(path) as tmp:
-            torch.save(value, tmp)
-        self._write_key(path, key)
+            return load(path)
+        with _locked(path):
+            if path.exists():  # another process computed it while this one waited
+                self.hits += 1
+                return load(path)
+            self.misses += 1
+            value = compute()
+            with atomic_path(path) as tmp:
+                save(value, tmp)
+            self._write_key(path, key)
         return value
 
     def _write_key(self, path: Path, key: dict[str, Any]) -> None:
         # The key beside the value: makes the cache inspectable (`cat .cache/orca-bench/*/x.json`).
         write_text(path.with_suffix(".json"), json.dumps(key, sort_keys=True, default=str, indent=1))
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock beside ``path`` (released by the kernel if the holder dies)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no cross-process de-duplication, still correct
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -102,6 +102,18 @@ def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
     return encoder.features(encoder.prepare(raw), context)
 
 
+@torch.no_grad()
+def _static_features(encoder, condition, raw: torch.Tensor, cache: DiskCache, prepared_key: dict,
+                     label: str = "") -> torch.Tensor:
+    """Features of every frame for a frozen encoder and a static condition.  When the encoder caches its
+    ``prepare`` stage and the condition ignores frames, the cached stage feeds ``features`` directly."""
+    if not getattr(encoder, "caches_prepared", False) or (condition is not None and condition.prepare(raw[:1]) is not None):
+        return _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label)
+    prepared = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
+    context = condition(None, 1) if condition is not None else None
+    return _chunked(lambda p: encoder.features(p, context), prepared, progress=label)
+
+
 def trains_upstream(encoder, condition) -> bool:
     """True when features cannot be cached: a learnable condition or a trainable encoder."""
     return (condition is not None and not condition.static) or any(p.requires_grad for p in encoder.parameters())
@@ -122,9 +134,9 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     learnable = trains_upstream(encoder, condition)
     with torch.no_grad():
         shape = tuple(frame_features(encoder, condition, raw[:1]).shape[1:])
+    prepared_key = {**base_key, "stage": "encoder.prepare"}
     if learnable:
-        enc_inputs = cache.get_or_compute_tensor({**base_key, "stage": "encoder.prepare"},
-                                                 lambda: _chunked(encoder.prepare, raw, progress=label))
+        enc_inputs = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
         if condition is not None and condition.prepare(raw[:1]) is not None:
             cond_key = {**base_key, "stage": "condition.prepare", "condition": condition_key(condition, raw[:1])}
             cond_inputs = cache.get_or_compute_tensor(cond_key, lambda: _chunked(condition.prepare, raw, progress=label))
@@ -132,7 +144,7 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
         ctx_key = condition_key(condition, raw[:1]) if condition is not None else None
         enc_inputs = cache.get_or_compute_tensor(
             {**base_key, "stage": "features", "condition": ctx_key},
-            lambda: _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label))
+            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label))
     obs = np.concatenate([e.obs for e in demos.episodes])
     proprio = torch.from_numpy(obs[:, : cfg.task.proprio_dim]).float()
     actions = torch.from_numpy(np.concatenate([e.actions for e in demos.episodes])).float()

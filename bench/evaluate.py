@@ -63,7 +63,7 @@ def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], vide
     envs = [task.make_env() for _ in seeds]
     try:
         observations = [env.reset(s) for env, s in zip(envs, seeds)]
-        k, horizon, h = len(seeds), task.horizon, profile.history
+        k, horizon, h = len(seeds), profile.eval_horizon_for(task), profile.history
         rewards = np.zeros((k, horizon), dtype=np.float64)
         successes = np.zeros((k, horizon), dtype=bool)
         videos: list[list[np.ndarray]] = [[] for _ in range(min(video_episodes, k))]

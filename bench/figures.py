@@ -1,5 +1,7 @@
-"""Learning curves per table: the metric of every online evaluation vs epoch, one line per method (mean
-over seeds, band = min..max over seeds), one panel per task.  PNG, from the records' ``evaluations``.
+"""Learning curves per table, one line per method (mean over seeds, band = min..max over seeds), one panel
+per task, PNG: the metric of every online evaluation vs epoch (from the records' ``evaluations``), and the
+behaviour-cloning loss of every epoch (``train.loss``), which shows training even where a profile
+evaluates only once.
 """
 from __future__ import annotations
 
@@ -24,9 +26,19 @@ def curves_frame(frame: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["task", "method", "seed", "epoch", "value", "metric"])
 
 
-def learning_curves_png(grid: Grid, frame: pd.DataFrame, profile: str) -> bytes | None:
-    """The figure as PNG bytes; None when the grid has no evaluations to draw."""
-    curves = curves_frame(frame)
+def loss_frame(frame: pd.DataFrame) -> pd.DataFrame:
+    """One row per (task, method, seed, epoch) of ok records: that epoch's mean training loss."""
+    rows = []
+    for r in frame[frame["status"] == "ok"].itertuples():
+        for epoch, loss in enumerate(r.record.get("train", {}).get("loss", []), start=1):
+            rows.append(dict(task=r.task, method=r.method, seed=r.seed, epoch=epoch, value=float(loss),
+                             metric="BC loss (MSE)"))
+    return pd.DataFrame(rows, columns=["task", "method", "seed", "epoch", "value", "metric"])
+
+
+def learning_curves_png(grid: Grid, frame: pd.DataFrame, profile: str, kind: str = "metric") -> bytes | None:
+    """The figure as PNG bytes (``kind`` "metric" or "loss"); None when the grid has nothing to draw."""
+    curves = curves_frame(frame) if kind == "metric" else loss_frame(frame)
     if curves.empty:
         return None
     import matplotlib
@@ -60,10 +72,13 @@ def learning_curves_png(grid: Grid, frame: pd.DataFrame, profile: str) -> bytes 
             ax.plot(epochs, g.mean().values, marker="o", ms=3, lw=1.2, color=colors(j % 10),
                     label=f"{labels[method]} (n={m['seed'].nunique()})")
             ax.fill_between(epochs, g.min().values, g.max().values, color=colors(j % 10), alpha=0.15, lw=0)
+        if kind == "loss":
+            ax.set_yscale("log")
         ax.legend(fontsize=6, loc="best")
     for k in range(len(tasks), nrows * ncols):
         axes[k // ncols][k % ncols].axis("off")
-    fig.suptitle(f"{grid.name} ({grid.paper_table}): evaluation metric vs epoch, profile {profile}; "
+    what = "evaluation metric" if kind == "metric" else "behaviour-cloning loss"
+    fig.suptitle(f"{grid.name} ({grid.paper_table}): {what} vs epoch, profile {profile}; "
                  "line = mean over seeds, band = min..max", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
@@ -74,7 +89,8 @@ def learning_curves_png(grid: Grid, frame: pd.DataFrame, profile: str) -> bytes 
 
 def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profile: str = "tiny",
                           frame: pd.DataFrame | None = None) -> Path | None:
-    """Write ``results/tables/<profile>/<grid>.png`` atomically; None (nothing written) without records."""
+    """Write ``results/tables/<profile>/<grid>.png`` (metric) and ``<grid>_loss.png`` atomically; returns the
+    metric figure's path, None (nothing written) without records."""
     from bench.tables import output_dir, records_frame
 
     frame = records_frame(results_dir, profile, grid) if frame is None else frame
@@ -83,4 +99,7 @@ def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profi
         return None
     path = output_dir(results_dir, profile) / f"{grid.name}.png"
     write_bytes(path, png)
+    loss_png = learning_curves_png(grid, frame, profile, kind="loss")
+    if loss_png is not None:
+        write_bytes(path.with_name(f"{grid.name}_loss.png"), loss_png)
     return path

@@ -29,6 +29,9 @@ class Profile:
     eval_every: int = 10
     #: Evaluation episodes per evaluation, per suite (CortexBench: DMC 10, MetaWorld 25, Adroit 25).
     eval_episodes: dict[str, int] = field(default_factory=dict)
+    #: Steps per evaluation episode, per suite; a suite not named runs the task's own horizon (the
+    #: protocol).  A budget for small profiles: evaluation dominates a tiny run (render + encoder per step).
+    eval_horizon: dict[str, int] = field(default_factory=dict)
     #: Evaluation episode i starts from seed eval_seed + i, so every evaluation sees the same starts.
     eval_seed: int = 100_000
     #: Frames of history fed to the policy (CortexBench: 3).
@@ -42,6 +45,8 @@ class Profile:
     #: Cap on steps per epoch when features cannot be cached (learnable condition or trained encoder: every
     #: step runs the U-Net or ViT forward and backward on ~3 x batch frames); 0 = ``steps_per_epoch``.
     upstream_steps_per_epoch: int = 0
+    #: Batch size of those upstream steps; 0 = ``batch_size``.
+    upstream_batch_size: int = 0
     lr: float = 1e-3
     #: Output channels of the compression layer applied to every method's feature map (paper: 48).
     compression_channels: int = 48
@@ -52,6 +57,10 @@ class Profile:
     seeds: tuple[int, ...] = (0, 1, 2)
     #: Textual-inversion steps that learn TADP's [S*] token before behaviour cloning.
     textual_inversion_steps: int = 500
+    #: CPU threads for torch in a run; 0 = torch's default (all cores, or cores // jobs in a sweep).  Small
+    #: models run fastest on one thread (the tiny SD U-Net: 4.5 vs 14 ms a frame on 1 vs 2 threads, the
+    #: kernels are too small to split), and a fixed count makes records the same on any machine.
+    torch_threads: int = 0
     #: Worker processes for online evaluation (each with its own simulator and renderer).
     eval_workers: int = 1
     #: Episodes stepped in lockstep (one encoder batch).  Results depend on this grouping (batched float
@@ -63,6 +72,11 @@ class Profile:
 
     def eval_episodes_for(self, suite: str) -> int:
         return int(self.eval_episodes[suite])
+
+    def eval_horizon_for(self, task) -> int:
+        """Steps of an evaluation episode of ``task``: the profile's cap for its suite, else its horizon."""
+        cap = int(self.eval_horizon.get(task.suite, 0))
+        return min(cap, task.horizon) if cap > 0 else task.horizon
 
     def eval_epochs(self) -> list[int]:
         epochs = [e for e in range(self.eval_every, self.epochs + 1, self.eval_every)]
@@ -95,17 +109,29 @@ PROFILES: dict[str, Profile] = {
         model_size="tiny",
         image_size=64,
         demos={"dmc": 5, "metaworld": 5, "adroit": 2},
-        epochs=30,
-        eval_every=15,
-        eval_episodes={"dmc": 1, "metaworld": 3, "adroit": 3},
+        # Budgets sized so `make table1` (8 methods x 10 tasks x 3 seeds = 240 runs) fits in 15 minutes on
+        # a 2-core CPU (README, "Speed").  Evaluation is the hot path: a lockstep step costs a render plus an
+        # encoder call at batch 1 (~6 ms for the traced tiny SD U-Net + VAE), so tiny evaluates once, at
+        # the end, one episode with a capped horizon; the demos, the models' classes and the pipeline are
+        # the paper's.  `--set profile.eval_horizon={}` (etc.) restores any part of the protocol.
+        epochs=10,
+        eval_every=10,
+        eval_episodes={"dmc": 1, "metaworld": 1, "adroit": 3},
+        # The experts solve the MetaWorld tasks in 60-110 steps (one bin-picking demo: 208).
+        eval_horizon={"dmc": 250, "metaworld": 200},
         history=3,
-        batch_size=64,
+        # The compression conv's forward and backward dominate a step (~5 ms at batch 64 on one core).
+        batch_size=32,
+        steps_per_epoch=40,
         lr=1e-3,
         compression_channels=16,
         policy_hidden=256,
-        # Learnable conditions run the U-Net forward and backward on ~3 x 64 frames a step (~1 s on 2 CPU
-        # cores at this size): 2 steps per epoch keeps a tiny ORCA/CoOp run near a minute of training.
+        # Learnable conditions run the U-Net (and ORCA the text encoder per frame) forward and backward on
+        # ~3 x batch frames a step: ~0.3 s (CoOp) to ~0.65 s (ORCA) at batch 64 on one core, so tiny runs
+        # take few, small upstream steps.
         upstream_steps_per_epoch=2,
+        upstream_batch_size=16,
+        torch_threads=1,
         seeds=(0, 1, 2),
         textual_inversion_steps=20,
     ),

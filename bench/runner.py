@@ -7,6 +7,7 @@ that fails is recorded as failed (status, error) and the caller goes on.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 import traceback
 from pathlib import Path
@@ -51,8 +52,9 @@ def protocol(cfg: RunConfig) -> dict[str, Any]:
         "eval_epochs": p.eval_epochs(), "eval_episodes": p.eval_episodes_for(t.suite), "eval_seed": p.eval_seed, "eval_batch": p.eval_batch,
         "metric_rule": t.metric_rule(), "metric": t.metric, "camera": t.camera, "orientation": t.orientation,
         "image_size": p.image_size, "history": p.history, "steps_per_epoch": p.steps_per_epoch,
-        "upstream_steps_per_epoch": p.upstream_steps_per_epoch, "history_fusion": p.history_fusion,
-        "proprio_dim": t.proprio_dim, "horizon": t.horizon, "batch_size": p.batch_size, "lr": p.lr,
+        "upstream_steps_per_epoch": p.upstream_steps_per_epoch,
+        "upstream_batch_size": p.upstream_batch_size or p.batch_size, "history_fusion": p.history_fusion,
+        "proprio_dim": t.proprio_dim, "horizon": t.horizon, "eval_horizon": p.eval_horizon_for(t), "batch_size": p.batch_size, "lr": p.lr,
         "compression_channels": p.compression_channels, "render": RENDER_SETTINGS,
         "deterministic_actions": True, "action_clipping": True,
     }
@@ -96,10 +98,13 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
                        "frozen_params": sum(p.numel() for p in agent.parameters() if not p.requires_grad),
                        "samples": len(data), "cached_features": data.cached_features, "feature_shape": list(fshape)}
 
-    steps_per_epoch = cfg.profile.steps_per_epoch
-    if not data.cached_features and cfg.profile.upstream_steps_per_epoch:
-        steps_per_epoch = cfg.profile.upstream_steps_per_epoch
-    record["train"]["steps_per_epoch"] = steps_per_epoch or -(-len(data) // cfg.profile.batch_size)
+    steps_per_epoch, batch_size = cfg.profile.steps_per_epoch, cfg.profile.batch_size
+    if not data.cached_features:
+        steps_per_epoch = cfg.profile.upstream_steps_per_epoch or steps_per_epoch
+        batch_size = cfg.profile.upstream_batch_size or batch_size
+    full_pass = -(-len(data) // batch_size)
+    steps_per_epoch = min(steps_per_epoch, full_pass) if steps_per_epoch else full_pass
+    record["train"].update(steps_per_epoch=steps_per_epoch, batch_size=batch_size)
     partial = checkpoint_path(results_dir, cfg, partial=True)
     start_epoch, losses, evaluations = 0, [], []
     if partial.exists():
@@ -154,7 +159,7 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
 
         label = f"train {cfg.task.name}/{cfg.method.name}/seed{cfg.seed}" if progress else ""
         try:
-            losses = train(agent, data, optimizer, cfg.profile.epochs, cfg.profile.batch_size, cfg.seed,
+            losses = train(agent, data, optimizer, cfg.profile.epochs, batch_size, cfg.seed,
                            steps_per_epoch=steps_per_epoch, start_epoch=start_epoch, losses=losses, after_epoch=after_epoch, progress=label)
         finally:
             tracker.close()
@@ -181,6 +186,18 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
     return record
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run with ``n`` torch threads (0: leave them), restoring the previous count after."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _demo_frames_fn(cfg: RunConfig, demos):
     def frames() -> torch.Tensor:
         from bench.frames import demo_frames
@@ -188,6 +205,16 @@ def _demo_frames_fn(cfg: RunConfig, demos):
         return torch.from_numpy(demo_frames(cfg.task, demos, cfg.profile.image_size))
 
     return frames
+
+
+def record_is_current(record: dict[str, Any], cfg: RunConfig) -> bool:
+    """True unless the record was made with other settings than ``cfg`` resolves to today (a profile,
+    encoder or condition default changed since): such a record is stale and the run is redone."""
+    import json
+
+    if "config" not in record:
+        return True
+    return record["config"] == json.loads(json.dumps(cfg.to_dict(), default=str))
 
 
 def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides: dict | None = None,
@@ -203,7 +230,7 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
     if path.exists() and not force:
         try:
             existing = read_record(path)
-            if existing["status"] == "ok":
+            if existing["status"] == "ok" and record_is_current(existing, cfg):
                 existing["_skipped"] = True
                 return existing
         except UserError:
@@ -213,8 +240,9 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
         if partial.exists():
             partial.unlink()
     try:
-        record = execute(cfg, results_dir, progress=progress, video_episodes=video_episodes,
-                         eval_workers=eval_workers)
+        with torch_threads(cfg.profile.torch_threads):
+            record = execute(cfg, results_dir, progress=progress, video_episodes=video_episodes,
+                             eval_workers=eval_workers)
     except KeyboardInterrupt:
         raise
     except Exception as e:  # noqa: BLE001 - any failure inside a run is recorded, the sweep goes on

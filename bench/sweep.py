@@ -178,9 +178,22 @@ def _has_ok_record(spec: RunSpec) -> bool:
     if not path.exists():
         return False
     try:
-        return read_record(path)["status"] == "ok"
+        record = read_record(path)
     except UserError:
         return False  # unreadable or stale: the run function reruns it
+    if record["status"] != "ok":
+        return False
+    if "config" in record:  # made by the bench's runner: still what these settings resolve to?
+        from bench.build import resolve_run
+        from bench.runner import record_is_current
+
+        try:
+            cfg = resolve_run(spec.task, spec.method, spec.seed, spec.profile,
+                              dict(spec.overrides) or None, check_weights=False)
+        except UserError:
+            return False
+        return record_is_current(record, cfg)
+    return True
 
 
 # --- one run, in whatever process runs it ----------------------------------------------------------------
@@ -281,32 +294,52 @@ def _log_outcome(log: Callable[[str], None], i: int, n: int, o: Outcome) -> None
     log(f"[{i}/{n}] {o.status:7s} {o.spec.key}  {tail}  ({o.seconds:.1f} s)")
 
 
+def execute_group(run_fn: RunFn | None, specs: Sequence[RunSpec], threads: int = 0) -> list[Outcome]:
+    """The seeds of one (task, method) in order, in one process: the first computes the frozen frames and
+    features, the others read them from the cache."""
+    return [execute(run_fn, spec, threads) for spec in specs]
+
+
+def local_groups(runs: Sequence[RunSpec]) -> list[list[RunSpec]]:
+    """Runs grouped by (task, method), groups ordered method by method across tasks, so workers running at
+    the same time mostly need different tasks' frames (and never the same features)."""
+    groups: dict[tuple[str, str], list[RunSpec]] = {}
+    for spec in runs:
+        groups.setdefault((spec.task, spec.method), []).append(spec)
+    methods = list(dict.fromkeys(s.method for s in runs))
+    return sorted(groups.values(), key=lambda g: methods.index(g[0].method))
+
+
 def run_local(runs: Sequence[RunSpec], run_fn: RunFn | None, jobs: int,
               log: Callable[[str], None] = print) -> list[Outcome]:
     """A process pool (spawn: no forked torch/CUDA state) of ``jobs`` workers, each capped to
-    cores // jobs threads."""
+    cores // jobs threads (small models run fastest on one thread per process: measured 3x faster than two
+    threads for the tiny SD U-Net), each working through (task, method) groups of seeds."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
     if not runs:
         return []
-    jobs = max(1, min(jobs, len(runs)))
+    groups = local_groups(runs)
+    jobs = max(1, min(jobs, len(groups)))
     threads = threads_per_job(jobs)
     outcomes = []
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
                              initializer=_set_threads, initargs=(threads,)) as pool:
-        futures = {pool.submit(execute, run_fn, spec, threads): spec for spec in runs}
+        futures = {pool.submit(execute_group, run_fn, group, threads): group for group in groups}
         for fut in as_completed(futures):
-            spec = futures[fut]
+            group = futures[fut]
             try:
-                o = fut.result()
+                done = fut.result()
             except BrokenProcessPool as e:  # a worker died (killed, out of memory, segfault)
-                o = Outcome(spec, "failed", f"worker process died ({e}); no record written")
+                done = [Outcome(spec, "failed", f"worker process died ({e}); no record written") for spec in group]
             except Exception as e:  # noqa: BLE001 - e.g. an unpicklable run function or result
-                o = Outcome(spec, "failed", f"{type(e).__name__}: {e} (in the worker pool; no record written)")
-            outcomes.append(o)
-            _log_outcome(log, len(outcomes), len(runs), o)
+                done = [Outcome(spec, "failed", f"{type(e).__name__}: {e} (in the worker pool; no record written)")
+                        for spec in group]
+            for o in done:
+                outcomes.append(o)
+                _log_outcome(log, len(outcomes), len(runs), o)
     return outcomes
 
 
@@ -429,7 +462,8 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
                        p.invalid, would_run=p.runs, dry_run=True)
     jobs = jobs or available_cores()
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
-        + (f", {min(jobs, max(1, len(p.runs)))} jobs x {threads_per_job(jobs)} threads" if launcher == "local" else ""))
+        + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {threads_per_job(jobs)} threads"
+           if launcher == "local" else ""))
     if launcher == "local":
         done = run_local(p.runs, run_fn, jobs, log)
     elif launcher == "slurm":

@@ -33,7 +33,8 @@ def trainable_modules(agent) -> list[nn.Module]:
 
 def make_optimizer(agent, lr: float) -> torch.optim.Optimizer:
     params = [p for p in agent.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=lr)
+    # The fused kernel: one op per step instead of ~10 per tensor (measured 1.7 vs 2.4 ms per tiny step).
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:

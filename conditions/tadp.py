@@ -5,10 +5,12 @@ the task's demo frames: the SD denoising loss ||eps - eps_theta(z_t, t; C(S*))||
 and noise, the full frozen U-Net predicting eps, everything frozen but the S* row.  After that the context
 is fixed for the whole of behaviour cloning, so the condition is declared ``static = True``: it has no
 parameters during policy learning and the runner may cache its feature maps, keyed by ``static_key``,
-which names the learned embedding (task, seed, steps, weights, settings).
+which names the learned embedding (task, steps, weights, settings, and the run seed with ``per_seed``).
 
-The learned embedding is cached on disk (``<cache_dir>/tadp/<hash>.pt``, written atomically, loaded with
-``weights_only=True``), so every run seed re-uses its own S* and a rerun does not repeat the inversion.
+S* belongs to the task, like its caption: learned once with ``inversion_seed`` and shared by every run seed
+(so are its cached features); ``per_seed=True`` learns one per run seed instead.  The learned embedding is
+cached on disk (``<cache_dir>/tadp/<hash>.pt``, written atomically, loaded with ``weights_only=True``), so
+a rerun does not repeat the inversion.
 
 Choices the papers leave open (config fields): S* starts from the embedding of ``init_word``
 ("simulation": the frames are simulator renders); inversion trains with the very prompt used afterwards
@@ -134,10 +136,13 @@ class TadpCondition(Condition):
 
     def embedding_key(self, inputs: ConditionInputs) -> dict[str, Any]:
         c: TadpConfig = self.config
-        return {"kind": "tadp-s*", "task": inputs.task_name, "prompt": self.prompt, "seed": inputs.seed,
+        return {"kind": "tadp-s*", "task": inputs.task_name, "prompt": self.prompt, "seed": self.inversion_seed(inputs),
                 "steps": int(inputs.textual_inversion_steps), "weights": inputs.encoder.weights_id(),
                 "init_word": c.init_word, "lr": c.lr, "batch_size": c.batch_size, "max_frames": c.max_frames,
                 "model_size": inputs.model_size, "extra": {k: str(v) for k, v in sorted(inputs.extra.items())}}
+
+    def inversion_seed(self, inputs: ConditionInputs) -> int:
+        return int(inputs.seed) if self.config.per_seed else int(self.config.inversion_seed)
 
     def _cache_path(self, inputs: ConditionInputs) -> Path:
         from bench.cache import cache_root
@@ -163,7 +168,7 @@ class TadpCondition(Condition):
         with torch.no_grad():
             latents = torch.cat([encoder.prepare(frames[i : i + 16]) for i in range(0, len(frames), 16)])
         token, losses = textual_inversion(encoder, self._prompt, init, latents, inputs.textual_inversion_steps,
-                                          c.lr, c.batch_size, inputs.seed)
+                                          c.lr, c.batch_size, self.inversion_seed(inputs))
         token = token.cpu()
         save_torch(path, {"embedding": token, "losses": torch.tensor(losses)})
         write_text(path.with_suffix(".json"), json.dumps(self.key, indent=1, sort_keys=True) + "\n")
@@ -191,6 +196,10 @@ class TadpConfig(ConditionConfig):
     batch_size: int = 4
     #: Demo frames the inversion sees, spaced evenly (0: all).
     max_frames: int = 64
+    #: False: one S* per task, learned with ``inversion_seed`` (textual inversion is preprocessing, like a
+    #: caption); True: one per run seed.
+    per_seed: bool = False
+    inversion_seed: int = 0
 
     def build(self, inputs: ConditionInputs) -> Condition:
         return TadpCondition(self, inputs)

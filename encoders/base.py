@@ -60,6 +60,10 @@ class EncoderConfig:
 class Encoder(nn.Module):
     """A frozen visual encoder (all of its parameters are frozen unless a method fine-tunes it)."""
 
+    #: True when ``prepare`` is a costly frozen model (SD's VAE): its output is cached on disk once per
+    #: frame and shared by every method on this encoder, static conditions included.
+    caches_prepared: bool = False
+
     def __init__(self, config: EncoderConfig):
         super().__init__()
         self.config = config

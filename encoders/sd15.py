@@ -41,11 +41,13 @@ from typing import ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
 from encoders._common import locate_folder, report_from, wants_random
 from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders.tracing import TraceCache, TraceGate
 
 DEFAULT_HUB_ID = "runwayml/stable-diffusion-v1-5"
 
@@ -111,7 +113,41 @@ def _frame_seed(noise_seed: int, latent: torch.Tensor) -> int:
     return int.from_bytes(h.digest(), "little") & ((1 << 63) - 1)
 
 
+def merge_block_maps(maps: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Block maps resized to the largest one's grid and concatenated along channels."""
+    hw = max((m.shape[-2:] for m in maps.values()), key=lambda s: s[0] * s[1])
+    out = [m if tuple(m.shape[-2:]) == tuple(hw) else
+           F.interpolate(m, size=tuple(hw), mode="bilinear", align_corners=False) for m in maps.values()]
+    return torch.cat(out, dim=1)
+
+
+class _PixelsToLatents(nn.Module):
+    """The VAE stage as a module to trace."""
+
+    def __init__(self, encoder: "SD15Encoder"):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.encoder.encode_pixels(frames)
+
+
+class _BlockFeatures(nn.Module):
+    """The U-Net stage as a module to trace: the whole forward with capture hooks (a trace cannot stop
+    early; freezing drops the ops after the last hooked block)."""
+
+    def __init__(self, encoder: "SD15Encoder"):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, z_t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        e = self.encoder
+        return merge_block_maps(e._unet_blocks(z_t, context, e.layers, stop_early=False))
+
+
 class SD15Encoder(Encoder):
+    caches_prepared = True  # the VAE: ~1.3 ms a frame on one core, shared by all SD methods
+
     def __init__(self, config: "SD15Config", vae, unet, text, scheduler, weights_id: str):
         super().__init__(config)
         self.vae = vae
@@ -124,6 +160,12 @@ class SD15Encoder(Encoder):
         # Buffer so it follows .to(device); float64 schedule cast once to float32.
         self.register_buffer("alphas_cumprod", scheduler.alphas_cumprod.to(torch.float32).clone(), persistent=False)
         freeze(self)
+        # Plain containers (not submodules): traced graphs and the wrappers they were traced from.
+        self._traces = TraceCache()
+        self._wrappers: dict[type, nn.Module] = {}
+        self._trace_vae, self._trace_unet = TraceGate(vae), TraceGate(unet)
+        self._attention_modules = [m for m in unet.modules() if hasattr(m, "processor")]
+        self._attention_types = self._processor_types()
 
     @property
     def text(self):
@@ -134,6 +176,11 @@ class SD15Encoder(Encoder):
     @torch.no_grad()
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> VAE posterior mean x scaling_factor, (B, 4, H/8, W/8)."""
+        if self._trace_vae:
+            return self._traces("vae", self._wrapper(_PixelsToLatents), frames)
+        return self.encode_pixels(frames)
+
+    def encode_pixels(self, frames: torch.Tensor) -> torch.Tensor:
         x = frames.to(self.alphas_cumprod.device).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
         size = self.config.image_size
         if size and tuple(x.shape[-2:]) != (size, size):
@@ -165,7 +212,9 @@ class SD15Encoder(Encoder):
     def block_outputs(self, latents: torch.Tensor, context: torch.Tensor, layers=None) -> dict[str, torch.Tensor]:
         """Runs the unmodified U-Net on the noised latents and returns {layer: (B, C, h, w)}; stops after
         the last requested block."""
-        layers = tuple(layers or self.layers)
+        return self._unet_blocks(self.noisy_latents(latents), context, tuple(layers or self.layers))
+
+    def _unet_blocks(self, z_t: torch.Tensor, context: torch.Tensor, layers: tuple, stop_early: bool = True):
         last = max(layers, key=_ORDER.__getitem__)
         captured: dict[str, torch.Tensor] = {}
         handles = []
@@ -173,14 +222,13 @@ class SD15Encoder(Encoder):
         def make_hook(name):
             def hook(module, args, output):
                 captured[name] = output[0] if isinstance(output, tuple) else output
-                if name == last:
+                if stop_early and name == last:
                     raise _StopForward
 
             return hook
 
         for name in layers:
             handles.append(unet_module(self.unet, name).register_forward_hook(make_hook(name)))
-        z_t = self.noisy_latents(latents)
         t = torch.full((z_t.shape[0],), int(self.config.timestep), device=z_t.device, dtype=torch.long)
         try:
             self.unet(z_t, t, encoder_hidden_states=context.to(z_t.dtype), return_dict=False)
@@ -202,11 +250,23 @@ class SD15Encoder(Encoder):
             )
         if context.shape[0] == 1 and prepared.shape[0] > 1:
             context = context.expand(prepared.shape[0], -1, -1)
-        maps = self.block_outputs(prepared, context)
-        hw = max((m.shape[-2:] for m in maps.values()), key=lambda s: s[0] * s[1])
-        out = [m if tuple(m.shape[-2:]) == tuple(hw) else
-               F.interpolate(m, size=tuple(hw), mode="bilinear", align_corners=False) for m in maps.values()]
-        return torch.cat(out, dim=1)
+        if self._trace_unet and self._default_attention():
+            z_t = self.noisy_latents(prepared)  # eagerly: per-frame noise is seeded from the latents' bytes
+            return self._traces("unet", self._wrapper(_BlockFeatures), z_t, context.to(z_t.dtype))
+        return merge_block_maps(self.block_outputs(prepared, context))
+
+    def _wrapper(self, cls):
+        if cls not in self._wrappers:
+            self._wrappers[cls] = cls(self)
+        return self._wrappers[cls]
+
+    def _default_attention(self) -> bool:
+        """False while other attention processors are installed (bench attention records maps in Python,
+        which a trace would skip)."""
+        return self._processor_types() == self._attention_types
+
+    def _processor_types(self) -> tuple[type, ...]:
+        return tuple(type(m.processor) for m in self._attention_modules)
 
     def feature_channels(self) -> int:
         ch = list(self.unet.config.block_out_channels)

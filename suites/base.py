@@ -113,13 +113,16 @@ class TaskSpec:
         return {
             "success_final": "100 * success flag at the final step, mean over episodes; best over evaluations",
             "success_steps": f"100 * (success on more than {self.success_min_steps} steps), mean over episodes; best over evaluations",
-            "return_div10": "episode return / 10, mean over episodes; best over evaluations",
+            "return_div10": "episode return / 10 over the 1000-step episode (100 x return / steps when a profile "
+                            "caps the evaluation episode), mean over episodes; best over evaluations",
         }[self.metric]
 
     def episode_metric(self, rewards: np.ndarray, successes: np.ndarray) -> float:
         """The per-episode number that evaluation averages."""
         if self.metric == "return_div10":
-            return float(np.sum(rewards)) / 10.0
+            # DMC rewards lie in [0, 1] per step: return / 10 maps a 1000-step episode onto 0..100; a capped
+            # evaluation episode keeps that scale.
+            return float(np.sum(rewards)) / 10.0 * (1000 / len(rewards)) if len(rewards) else 0.0
         if self.metric == "success_final":
             return 100.0 * float(bool(successes[-1])) if len(successes) else 0.0
         return 100.0 * float(int(np.sum(successes)) > self.success_min_steps)

@@ -52,6 +52,11 @@ class MetaWorldEnv(TaskEnv):
         env.seeded_rand_vec = True
         env.seed(int(seed))
         obs, _ = env.reset()
+        # MetaWorld moves bodies and goal sites (model.body_pos / site_pos) after its last mj_forward at
+        # reset: without this the first frame shows the previous episode's object positions.
+        import mujoco
+
+        mujoco.mj_forward(env.model, env.data)
         return self._obs(obs)
 
     def step(self, action: np.ndarray):
@@ -68,7 +73,9 @@ class MetaWorldEnv(TaskEnv):
 
     def render(self, size: int) -> np.ndarray:
         if self._frames is None:
-            self._frames = CameraFrames(self._env.model, self._env.data, self.spec.camera, self.spec.orientation)
+            # Small frames render decimated robot meshes (vertex work dominates CPU rendering at 64 px).
+            self._frames = CameraFrames(self._env.model, self._env.data, self.spec.camera, self.spec.orientation,
+                                        lod_xml=self._env.fullpath)
         return self._frames.render(size)
 
     def close(self) -> None:

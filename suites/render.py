@@ -13,7 +13,14 @@ import numpy as np
 from bench.errors import UserError
 
 #: Settings that change pixels: recorded with every frame cache key and every record.
-RENDER_SETTINGS = {"offsamples": 0, "shadows": False, "reflections": False, "skybox": True}
+#: ``mesh_lod`` (suites/mesh_lod.py): frames of at most ``max_size`` px, for suites that ask for it, render a
+#: copy of the model with every mesh above ``max_faces`` faces decimated and primitives tessellated more
+#: coarsely (``quality``: MuJoCo's vis.quality fields, defaults 28/16/4); larger frames render the
+#: simulator's own model.  Measured on MetaWorld at 64 px, one thread: 7-8.5 -> 2.2-2.5 ms per frame, 0.8-0.9
+#: grey levels mean absolute difference (max_faces 500: ~2 ms, 1.3-1.6 grey levels).
+RENDER_SETTINGS = {"offsamples": 0, "shadows": False, "reflections": False, "skybox": True,
+                   "mesh_lod": {"max_size": 128, "max_faces": 1000,
+                                "quality": {"numslices": 12, "numstacks": 6, "numquads": 2}}}
 
 _BACKENDS = ("egl", "osmesa")
 
@@ -84,15 +91,36 @@ class Renderer:
 
 
 class CameraFrames:
-    """One task camera's renderers, one per frame size, made on first use and closed together."""
+    """One task camera's renderers, one per frame size, made on first use and closed together.
 
-    def __init__(self, model, data, camera: str | int, orientation: str = "none"):
+    With ``lod_xml`` (the XML the model was compiled from), small frames come from a decimated render copy
+    of the model that mirrors the simulator's state before every frame (``RENDER_SETTINGS["mesh_lod"]``).
+    """
+
+    def __init__(self, model, data, camera: str | int, orientation: str = "none", lod_xml: str | None = None):
         self.model, self.data, self.camera, self.orientation = model, data, camera, orientation
+        self.lod_xml = lod_xml
+        self._lod = None
         self._by_size: dict[int, Renderer] = {}
 
+    def uses_lod(self, size: int) -> bool:
+        return self.lod_xml is not None and size <= RENDER_SETTINGS["mesh_lod"]["max_size"]
+
+    def _lod_view(self):
+        if self._lod is None:
+            from suites.mesh_lod import LodView
+
+            lod = RENDER_SETTINGS["mesh_lod"]
+            self._lod = LodView(self.model, self.data, self.lod_xml, lod["max_faces"], lod.get("quality"))
+        return self._lod
+
     def render(self, size: int) -> np.ndarray:
+        lod = self._lod_view() if self.uses_lod(size) else None
         if size not in self._by_size:
-            self._by_size[size] = Renderer(self.model, self.data, size, self.camera, self.orientation)
+            model, data = (lod.model, lod.data) if lod else (self.model, self.data)
+            self._by_size[size] = Renderer(model, data, size, self.camera, self.orientation)
+        if lod:
+            lod.sync()
         return self._by_size[size].render()
 
     def close(self) -> None:

@@ -210,8 +210,13 @@ def test_tadp_textual_inversion_lowers_its_denoising_loss_and_is_cached(enc, fra
     assert again.inversion["cached"] and torch.equal(again.token, tadp.token)
     assert torch.equal(again.context, tadp.context)
     assert list((tmp_path / "tadp").glob("*.pt")) and list((tmp_path / "tadp").glob("*.json"))
-    # Another seed is another S* (its own cache entry and feature-cache key).
-    other = build("tadp", enc, frames, tmp_path, steps=1, seed=1)
+    # S* belongs to the task: another run seed reads the same one; with per_seed it learns its own.
+    same = build("tadp", enc, frames, tmp_path, steps=16, seed=1, frames_fn=no_frames)
+    assert same.inversion["cached"] and same.static_key() == tadp.static_key()
+    import dataclasses
+
+    per_seed = dataclasses.replace(CONDITIONS.get("tadp"), per_seed=True)
+    other = per_seed.build(make_inputs(enc, frames, tmp_path, steps=1, seed=1))
     assert other.static_key() != tadp.static_key() and not other.inversion["cached"]
     assert sum(p.numel() for p in tadp.parameters()) == 0
 

@@ -16,6 +16,20 @@ def test_paper_profile_follows_the_protocol():
     assert p.model_size == "full"
 
 
+def test_eval_horizon_caps_only_the_named_suites():
+    from bench.registry import TASKS
+
+    assert get_profile("paper").eval_horizon_for(TASKS.get("walker-walk")) == 1000  # the protocol: the task's own
+    tiny = get_profile("tiny")
+    for name in ("walker-walk", "hammer", "pen"):
+        task = TASKS.get(name)
+        cap = tiny.eval_horizon.get(task.suite, 0)
+        assert tiny.eval_horizon_for(task) == (min(cap, task.horizon) if cap else task.horizon)
+    longer = override(tiny, {"eval_horizon": '{"dmc": 5000}'})
+    assert longer.eval_horizon_for(TASKS.get("walker-walk")) == 1000  # never past the task's horizon
+    assert override(tiny, {"eval_horizon": "{}"}).eval_horizon_for(TASKS.get("hammer")) == 500
+
+
 def test_every_profile_covers_every_suite():
     for p in PROFILES.values():
         assert set(p.demos) >= {"dmc", "metaworld", "adroit"} and set(p.eval_episodes) >= set(p.demos)

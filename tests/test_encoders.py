@@ -158,7 +158,8 @@ def _count_calls(modules):
     return counts, handles
 
 
-def test_sd_up_blocks_never_run_unless_asked(sd):
+def test_sd_up_blocks_never_run_unless_asked(sd, monkeypatch):
+    monkeypatch.setenv("ORCA_NO_TRACE", "1")  # the eager path (traces: next test)
     z, ctx = sd_inputs(sd)
     unet = sd.unet
     counts, handles = _count_calls([*unet.up_blocks, unet.conv_out, unet.mid_block])
@@ -174,6 +175,53 @@ def test_sd_up_blocks_never_run_unless_asked(sd):
         for h in handles:
             h.remove()
     assert not unet._forward_hooks and all(not b._forward_hooks for b in unet.down_blocks), "hooks left behind"
+
+
+def test_sd_traced_inference_equals_eager_and_skips_the_up_blocks(monkeypatch):
+    from encoders.sd15 import _BlockFeatures
+
+    enc = ENCODERS.get("sd15").build("tiny", seed=0)  # its own: traces and processors are per instance
+    x = frames(3)
+    with torch.no_grad():
+        monkeypatch.setenv("ORCA_NO_TRACE", "1")
+        z_eager = enc.prepare(x)
+        ctx = enc.text.encode_text("").expand(3, -1, -1)
+        eager = [enc.features(z_eager[:b], ctx[:b]) for b in (1, 3)]
+        assert len(enc._traces) == 0
+        monkeypatch.setenv("ORCA_NO_TRACE", "0")
+        assert torch.equal(enc.prepare(x), z_eager)
+        for _ in range(2):  # the first call traces, the second replays
+            assert all(torch.equal(enc.features(z_eager[:b], ctx[:b]), e) for b, e in zip((1, 3), eager))
+    assert len(enc._traces) == 3  # the VAE at batch 3, the U-Net at batches 1 and 3
+    traced = [fn for key, fn in enc._traces._traces.items() if key[0] == "unet"][0]
+    convs = sum(n.kind() in ("aten::_convolution", "aten::conv2d") for n in traced.graph.nodes())
+    unet = enc.unet
+    needed = sum(isinstance(m, torch.nn.Conv2d) for part in (unet.conv_in, *unet.down_blocks, unet.mid_block)
+                 for m in part.modules())
+    assert 0 < convs <= needed < sum(isinstance(m, torch.nn.Conv2d) for m in unet.modules())
+    with torch.enable_grad():  # training never uses a trace: gradients must flow to the context
+        c = ctx[:1].detach().clone().requires_grad_(True)
+        enc.features(z_eager[:1], c).sum().backward()
+        assert c.grad is not None and c.grad.abs().sum() > 0
+    assert isinstance(enc._wrappers[_BlockFeatures], _BlockFeatures)
+
+
+def test_sd_traces_step_aside_for_attention_capture_and_fine_tuning():
+    from encoders.finetune import apply_finetune
+
+    enc = ENCODERS.get("sd15").build("tiny", seed=0)
+    assert enc._default_attention()
+    enc.unet.set_attn_processor({k: type(p)() for k, p in enc.unet.attn_processors.items()})
+    assert enc._default_attention()  # same processor class: traces stay valid
+    from diffusers.models.attention_processor import AttnProcessor
+
+    enc.unet.set_attn_processor(AttnProcessor())
+    assert not enc._default_attention()  # another processor (bench attention installs its own): eager
+    lora = apply_finetune(ENCODERS.get("sd15").build("tiny", seed=0), "lora")
+    with torch.no_grad():
+        z = lora.prepare(frames(1))
+        lora.features(z, lora.text.encode_text(""))
+    assert [k[0] for k in lora._traces._traces] == ["vae"]  # trained U-Net weights are never baked into a trace
 
 
 def test_sd_gradients_reach_the_context(sd):

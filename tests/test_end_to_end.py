@@ -33,9 +33,12 @@ def test_record_is_complete(oracle_record):
     proto = rec["protocol"]
     assert (proto["demos"], proto["epochs"], proto["eval_episodes"], proto["camera"]) == (2, 4, 2, "corner")
     assert "final step" in proto["metric_rule"]
+    from bench.profiles import get_profile
+    assert proto["eval_horizon"] == get_profile("tiny").eval_horizon_for(resolve_run("drawer-open", "state-oracle", 0).task)
     assert rec["versions"]["mujoco"] == "3.3.0" and rec["versions"]["metaworld"] == "3.1.1"
     assert rec["git_commit"] and rec["profile"].startswith("tiny-") and rec["profile_base"] == "tiny"
     assert rec["timings"]["ms_per_frame"] > 0
+    assert rec["torch_threads"] == get_profile("tiny").torch_threads == 1  # the same count on any machine
     assert rec["train"]["learnable_params"]["total"] > 0 and len(rec["train"]["loss"]) == 4
     assert read_record(rec["_path"])["best"] == rec["best"]
     assert not checkpoint_path(results, resolve_run("drawer-open", "state-oracle", 0, "tiny", SMALL), partial=True).exists()
@@ -89,7 +92,8 @@ def test_scr_tiny_pixels_end_to_end(tmp_path):
              "profile.demos": {"metaworld": 1}, "profile.image_size": 32}
     rec = run_one("button-press-topdown", "scr", 0, "tiny", small, tmp_path)
     assert rec["status"] == "ok", rec.get("error")
-    assert rec["train"]["cached_features"] is True and rec["timings"]["feature_cache_misses"] == 1
+    # Two entries computed: the VAE latents (shared by every SD method on these frames) and the features.
+    assert rec["train"]["cached_features"] is True and rec["timings"]["feature_cache_misses"] == 2
     assert rec["protocol"]["image_size"] == 32 and len(rec["evaluations"]) == 1
     again = run_one("button-press-topdown", "scr", 1, "tiny", small, tmp_path)
     assert again["timings"]["feature_cache_hits"] == 1, "features are reused across seeds"
@@ -135,3 +139,33 @@ def test_feature_cache_key_follows_the_architecture(monkeypatch):
     after = encoder_key(cfg, cfg.encoder.build("tiny", 0), probe)
     assert before["weights"] == after["weights"] and before["architecture"] != after["architecture"]
     assert encoder_key(cfg, cfg.encoder.build("tiny", 0), probe[:, :32, :32])["prepared_shape"] != before["prepared_shape"]
+
+
+def test_a_record_made_with_other_settings_is_stale(oracle_record, tmp_path):
+    """A record whose settings differ from what the run resolves to today (a profile default changed) is
+    not skipped, by the runner or by a sweep's plan."""
+    import json
+    import shutil
+
+    from bench import sweep as sw
+    from bench.runner import record_is_current, run_record_path
+
+    results, rec = oracle_record
+    cfg = resolve_run("drawer-open", "state-oracle", 0, "tiny", SMALL)
+    assert record_is_current(read_record(rec["_path"]), cfg)
+    copy = tmp_path / "results"
+    shutil.copytree(results, copy)
+    path = run_record_path(copy, cfg)
+    stale = json.loads(path.read_text())
+    stale["config"]["profile"]["epochs"] += 1
+    path.write_text(json.dumps(stale))
+    assert not record_is_current(read_record(path), cfg)
+    # The sweep's plan: a record at the profile's own path, current, then made stale.
+    spec = sw.RunSpec("drawer-open", "metaworld", "state-oracle", 0, "tiny", str(copy))
+    plain = json.loads(json.dumps(resolve_run("drawer-open", "state-oracle", 0, "tiny").to_dict(), default=str))
+    spec.path().parent.mkdir(parents=True, exist_ok=True)
+    spec.path().write_text(json.dumps({**stale, "config": plain, "overrides": {}, "profile": "tiny"}))
+    assert sw._has_ok_record(spec)
+    plain["profile"]["epochs"] += 1
+    spec.path().write_text(json.dumps({**stale, "config": plain, "overrides": {}, "profile": "tiny"}))
+    assert not sw._has_ok_record(spec)

@@ -192,3 +192,28 @@ def test_demos_command_resumes_extends_and_verifies(tmp_path, monkeypatch, capsy
     assert [e.seed for e in demos.episodes] == [0, 1, 2] and demos.meta["seeds_tried"] == 3
     assert main(["demos", "--verify", "--task", name, "--episodes", "1"]) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def test_dmc_score_keeps_its_scale_on_a_capped_episode():
+    walker = TASKS.get("walker-walk")
+    full = np.full(1000, 0.5)
+    assert walker.episode_metric(full, np.zeros(1000, bool)) == 50.0  # return / 10
+    assert walker.episode_metric(full[:250], np.zeros(250, bool)) == 50.0  # same per-step reward, same score
+    assert walker.episode_metric(np.ones(250), np.zeros(250, bool)) == 100.0
+    hammer = TASKS.get("hammer")  # success at the final step of the episode that ran
+    assert hammer.episode_metric(np.zeros(3), np.array([False, True, True])) == 100.0
+    assert hammer.episode_metric(np.zeros(3), np.array([True, True, False])) == 0.0
+
+
+@pytest.mark.parametrize("name", ["drawer-open", "assembly"])
+def test_metaworld_first_frame_shows_the_reset_state(name):
+    """MetaWorld places objects after its last forward pass at reset; the first frame must show them
+    where the state says (restoring the state runs the forward pass)."""
+    env = TASKS.get(name).make_env()
+    try:
+        env.reset(100_003)
+        first = env.render(64).astype(int)
+        env.set_physics_state(env.physics_state())
+        assert np.abs(env.render(64).astype(int) - first).max() == 0
+    finally:
+        env.close()

@@ -136,6 +136,28 @@ def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     assert s3.ok and [o.spec.key for o in s3.by_status("done")] == ["hammer/scr/seed1"]
 
 
+def test_local_groups_keep_seeds_together_and_spread_tasks():
+    specs = sw.plan([GRID], seeds=(0, 1, 2), results_dir="/nonexistent").runs
+    groups = sw.local_groups(specs)
+    assert [(g[0].method, g[0].task) for g in groups] == [
+        ("scr", "assembly"), ("scr", "hammer"), ("state-oracle", "assembly"), ("state-oracle", "hammer")]
+    assert all([s.seed for s in g] == [0, 1, 2] and len({(s.task, s.method) for s in g}) == 1 for g in groups)
+    assert sorted(s.key for g in groups for s in g) == sorted(s.key for s in specs)
+
+
+def test_local_launcher_runs_a_groups_seeds_in_one_worker(tmp_path, env):
+    s = sw.sweep([GRID], "local", seeds=(0, 1, 2), jobs=2, results_dir=tmp_path, run_fn=fake_run,
+                 log=lambda _: None, methods=["scr", "state-oracle"])
+    assert len(s.outcomes) == 12
+    for task in ("assembly", "hammer"):
+        for method in ("scr", "state-oracle"):
+            pids = set()
+            for seed in (0, 1, 2):
+                path = record_path(tmp_path, "tiny", "metaworld", task, method, seed)
+                pids.add(read_record(path)["worker_pid"])
+            assert len(pids) == 1, (task, method, pids)
+
+
 def test_a_run_that_raises_is_reported_and_the_sweep_goes_on(tmp_path, env):
     env.setenv(RAISE_ENV, "assembly/state-oracle/0")
     s = sw.sweep([GRID], "local", seeds=(0,), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lambda _: None,

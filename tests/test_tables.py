@@ -242,7 +242,24 @@ def test_figure_png(results):
     path = write_learning_curves(GRIDS.get("table2"), results, "tiny")
     assert path == results / "tables" / "tiny" / "table2.png"
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The synthetic records carry no per-epoch losses: no loss figure.
+    assert not (results / "tables" / "tiny" / "table2_loss.png").exists()
     assert write_learning_curves(GRIDS.get("libero"), results, "tiny") is None  # nothing to draw
+
+
+def test_loss_curves_come_from_every_epoch(tmp_path):
+    from bench.figures import loss_frame, write_learning_curves
+    from bench.tables import records_frame
+
+    grid = GRIDS.get("table2")
+    for seed, scale in enumerate((1.0, 2.0)):
+        rec = make_record("pen", "scr", seed, [(3, [50.0])], train={"loss": [scale * 0.5, scale * 0.25, scale * 0.1]})
+        write_record(record_path(tmp_path, "tiny", "adroit", "pen", "scr", seed), rec)
+    losses = loss_frame(records_frame(tmp_path, "tiny", grid))
+    assert sorted(losses["epoch"].unique()) == [1, 2, 3]
+    assert losses[losses["epoch"] == 2]["value"].tolist() == [0.25, 0.5]
+    write_learning_curves(grid, tmp_path, "tiny")
+    assert (tmp_path / "tables" / "tiny" / "table2_loss.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_cli_writes_every_format(results, capsys):
