@@ -118,7 +118,7 @@ PROFILES: dict[str, Profile] = {
         eval_every=10,
         eval_episodes={"dmc": 1, "metaworld": 1, "adroit": 3},
         # The experts solve the MetaWorld tasks in 60-110 steps (one bin-picking demo: 208).
-        eval_horizon={"dmc": 250, "metaworld": 200},
+        eval_horizon={"dmc": 200, "metaworld": 150},
         history=3,
         # The compression conv's forward and backward dominate a step (~5 ms at batch 64 on one core).
         batch_size=32,
