@@ -7,6 +7,7 @@ used by every suite and recorded in every result (``RENDER_SETTINGS``).
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 
@@ -34,7 +35,21 @@ def ensure_gl_backend() -> str:
     # extra raster threads per process only contend for the same cores (measured: 6.2 vs 8.1 ms/frame).
     os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("PYOPENGL_PLATFORM", chosen if chosen in _BACKENDS else "")
+    _preload_triton()
     return chosen
+
+
+def _preload_triton() -> None:
+    """Triton ships its own LLVM; imported after Mesa's llvmpipe has loaded the system's, it kills the
+    process with a segfault (measured: render a frame, then ``import diffusers`` -> torch._dynamo ->
+    triton).  torch imports it lazily, so load it before the first GL context."""
+    import importlib.util
+
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # noqa: BLE001 - a broken triton only matters to code that needs it
+            pass
 
 
 class Renderer:

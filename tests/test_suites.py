@@ -217,3 +217,16 @@ def test_metaworld_first_frame_shows_the_reset_state(name):
         assert np.abs(env.render(64).astype(int) - first).max() == 0
     finally:
         env.close()
+
+
+def test_rendering_first_then_diffusers_does_not_crash():
+    """Mesa's LLVM loaded before triton's used to segfault the process (sweep workers render, then build
+    the next method's SD encoder)."""
+    import subprocess
+
+    code = ("from bench.registry import TASKS\n"
+            "env = TASKS.get('drawer-open').make_env(); env.reset(1); env.render(32); env.close()\n"
+            "import diffusers.utils.torch_utils\nprint('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=str(Path(__file__).resolve().parent.parent))
+    assert out.returncode == 0 and "ok" in out.stdout, (out.returncode, out.stderr[-2000:])
