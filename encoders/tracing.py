@@ -62,17 +62,24 @@ class TraceCache:
 
 class TraceGate:
     """Whether a module's calls may use traces: inference only (no autograd) on frozen weights (a trace
-    bakes the weights in).  Frozen-ness is read once, on the first call: encoders are frozen or unfrozen
+    bakes the weights in), and small modules only: Python's per-call cost matters where the arithmetic
+    is small (the tiny profile); a full-size U-Net is compute-bound, and tracing it would only add a
+    slow first call per shape.  Read once, on the first call: encoders are frozen or unfrozen
     (fine-tuning) when built, before any forward pass; iterating the parameters on every call would
     cost as much as the trace saves."""
 
+    #: Largest module (parameters) worth tracing.
+    max_parameters = 50_000_000
+
     def __init__(self, module: nn.Module):
         self._module = module
-        self._frozen: bool | None = None
+        self._eligible: bool | None = None
 
     def __bool__(self) -> bool:
         if not tracing_enabled() or torch.is_grad_enabled():
             return False
-        if self._frozen is None:
-            self._frozen = not any(p.requires_grad for p in self._module.parameters())
-        return self._frozen
+        if self._eligible is None:
+            params = list(self._module.parameters())
+            self._eligible = (not any(p.requires_grad for p in params)
+                              and sum(p.numel() for p in params) <= self.max_parameters)
+        return self._eligible

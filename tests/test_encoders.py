@@ -429,3 +429,16 @@ def test_perf_command_rejects_bad_sizes():
     from bench.cli import main
 
     assert main(["perf", "--sizes", "huge"]) == 2
+
+
+def test_traces_are_for_small_frozen_modules_only():
+    from encoders.tracing import TraceGate
+
+    small, big = torch.nn.Linear(4, 4).requires_grad_(False), torch.nn.Linear(4, 4).requires_grad_(False)
+    gate_small, gate_big = TraceGate(small), TraceGate(big)
+    gate_big.max_parameters = 10  # 20 parameters: too big to be worth a trace
+    with torch.no_grad():
+        assert gate_small and not gate_big
+    assert not gate_small  # autograd on: never
+    with torch.no_grad():
+        assert not TraceGate(torch.nn.Linear(4, 4))  # trainable weights: never
