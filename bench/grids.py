@@ -190,12 +190,10 @@ GRIDS.register(Grid(
     name="backbones", paper_table="Table A", paper_label="tab:backbones",
     caption=f"Different diffusion backbones on Adroit: success rates (%) {_SEEDS}.",
     rows=(
-        Row("clip", "CLIP", ("ViT-L/16",)),
-        Row("vc1", "VC-1", ("ViT-L/16",)),
-        Row("scr", "SCR", ("SD 1.5",)),
+        *_MAIN[:3],  # CLIP, VC-1, SCR
         Row("svd", "Video Diffusion", ("SVD",)),
         Row("sd3", "Diffusion Transformer", ("SD 3.0",)),
-        Row("orca", "ORCA (Ours)", ("SD 1.5",), latex=r"\textbf{ORCA (Ours)}"),
+        _MAIN[-1],  # ORCA
     ),
     groups=(ADROIT,), info_columns=("Backbone",), rules_before=(2, 5),
 ))

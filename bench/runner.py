@@ -207,6 +207,20 @@ def _demo_frames_fn(cfg: RunConfig, demos):
     return frames
 
 
+def current_ok_record(path: str | Path, cfg: RunConfig | None = None) -> dict[str, Any] | None:
+    """The record at ``path`` if it is ok and (given ``cfg``) made with today's settings; else None
+    (missing, unreadable, failed or stale: the run is redone)."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = read_record(path)
+    except UserError:
+        return None
+    ok = record["status"] == "ok" and (cfg is None or record_is_current(record, cfg))
+    return record if ok else None
+
+
 def record_is_current(record: dict[str, Any], cfg: RunConfig) -> bool:
     """True unless the record was made with other settings than ``cfg`` resolves to today (a profile,
     encoder or condition default changed since): such a record is stale and the run is redone."""
@@ -227,14 +241,10 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
     """
     cfg = resolve_run(task, method, seed, profile, overrides)
     path = run_record_path(results_dir, cfg)
-    if path.exists() and not force:
-        try:
-            existing = read_record(path)
-            if existing["status"] == "ok" and record_is_current(existing, cfg):
-                existing["_skipped"] = True
-                return existing
-        except UserError:
-            pass  # unreadable or stale record: run again
+    existing = None if force else current_ok_record(path, cfg)
+    if existing is not None:
+        existing["_skipped"] = True
+        return existing
     if force:
         partial = checkpoint_path(results_dir, cfg, partial=True)
         if partial.exists():

@@ -21,7 +21,7 @@ from typing import Any, Callable, Literal, Sequence
 
 from bench.errors import UserError, unknown_name
 from bench.grids import Grid, resolve
-from bench.records import read_record, record_path
+from bench.records import record_path
 
 LAUNCHERS = ("local", "slurm", "ray")
 RunFn = Callable[..., dict]
@@ -174,26 +174,19 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
 
 
 def _has_ok_record(spec: RunSpec) -> bool:
-    path = spec.path()
-    if not path.exists():
-        return False
-    try:
-        record = read_record(path)
-    except UserError:
-        return False  # unreadable or stale: the run function reruns it
-    if record["status"] != "ok":
-        return False
-    if "config" in record:  # made by the bench's runner: still what these settings resolve to?
-        from bench.build import resolve_run
-        from bench.runner import record_is_current
+    from bench.runner import current_ok_record, record_is_current
 
-        try:
-            cfg = resolve_run(spec.task, spec.method, spec.seed, spec.profile,
-                              dict(spec.overrides) or None, check_weights=False)
-        except UserError:
-            return False
-        return record_is_current(record, cfg)
-    return True
+    record = current_ok_record(spec.path())
+    if record is None or "config" not in record:  # no config: not made by the bench's runner
+        return record is not None
+    from bench.build import resolve_run
+
+    try:  # made by the runner: still what these settings resolve to?
+        cfg = resolve_run(spec.task, spec.method, spec.seed, spec.profile, dict(spec.overrides) or None,
+                          check_weights=False)
+    except UserError:
+        return False
+    return record_is_current(record, cfg)
 
 
 # --- one run, in whatever process runs it ----------------------------------------------------------------

@@ -121,28 +121,16 @@ def merge_block_maps(maps: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.cat(out, dim=1)
 
 
-class _PixelsToLatents(nn.Module):
-    """The VAE stage as a module to trace."""
+class _Stage(nn.Module):
+    """One of the encoder's methods as a module to trace (the encoder is its submodule, so its weights are
+    the trace's parameters)."""
 
-    def __init__(self, encoder: "SD15Encoder"):
+    def __init__(self, encoder: "SD15Encoder", method: str):
         super().__init__()
-        self.encoder = encoder
+        self.encoder, self.method = encoder, method
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.encoder.encode_pixels(frames)
-
-
-class _BlockFeatures(nn.Module):
-    """The U-Net stage as a module to trace: the whole forward with capture hooks (a trace cannot stop
-    early; freezing drops the ops after the last hooked block)."""
-
-    def __init__(self, encoder: "SD15Encoder"):
-        super().__init__()
-        self.encoder = encoder
-
-    def forward(self, z_t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        e = self.encoder
-        return merge_block_maps(e._unet_blocks(z_t, context, e.layers, stop_early=False))
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return getattr(self.encoder, self.method)(*inputs)
 
 
 class SD15Encoder(Encoder):
@@ -160,9 +148,9 @@ class SD15Encoder(Encoder):
         # Buffer so it follows .to(device); float64 schedule cast once to float32.
         self.register_buffer("alphas_cumprod", scheduler.alphas_cumprod.to(torch.float32).clone(), persistent=False)
         freeze(self)
-        # Plain containers (not submodules): traced graphs and the wrappers they were traced from.
+        # Plain containers (not submodules): traced graphs and the stage modules they were traced from.
         self._traces = TraceCache()
-        self._wrappers: dict[type, nn.Module] = {}
+        self._stages: dict[str, nn.Module] = {}
         self._trace_vae, self._trace_unet = TraceGate(vae), TraceGate(unet)
         self._attention_modules = [m for m in unet.modules() if hasattr(m, "processor")]
         self._attention_types = self._processor_types()
@@ -177,7 +165,7 @@ class SD15Encoder(Encoder):
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) -> VAE posterior mean x scaling_factor, (B, 4, H/8, W/8)."""
         if self._trace_vae:
-            return self._traces("vae", self._wrapper(_PixelsToLatents), frames)
+            return self._traces("vae", self._stage("encode_pixels"), frames)
         return self.encode_pixels(frames)
 
     def encode_pixels(self, frames: torch.Tensor) -> torch.Tensor:
@@ -252,13 +240,18 @@ class SD15Encoder(Encoder):
             context = context.expand(prepared.shape[0], -1, -1)
         if self._trace_unet and self._default_attention():
             z_t = self.noisy_latents(prepared)  # eagerly: per-frame noise is seeded from the latents' bytes
-            return self._traces("unet", self._wrapper(_BlockFeatures), z_t, context.to(z_t.dtype))
+            return self._traces("unet", self._stage("noised_block_features"), z_t, context.to(z_t.dtype))
         return merge_block_maps(self.block_outputs(prepared, context))
 
-    def _wrapper(self, cls):
-        if cls not in self._wrappers:
-            self._wrappers[cls] = cls(self)
-        return self._wrappers[cls]
+    def noised_block_features(self, z_t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``features`` from already noised latents, running the whole U-Net (a trace cannot stop early;
+        freezing it drops the ops after the last hooked block)."""
+        return merge_block_maps(self._unet_blocks(z_t, context, self.layers, stop_early=False))
+
+    def _stage(self, method: str) -> nn.Module:
+        if method not in self._stages:
+            self._stages[method] = _Stage(self, method)
+        return self._stages[method]
 
     def _default_attention(self) -> bool:
         """False while other attention processors are installed (bench attention records maps in Python,

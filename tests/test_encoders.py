@@ -178,7 +178,7 @@ def test_sd_up_blocks_never_run_unless_asked(sd, monkeypatch):
 
 
 def test_sd_traced_inference_equals_eager_and_skips_the_up_blocks(monkeypatch):
-    from encoders.sd15 import _BlockFeatures
+    from encoders.sd15 import _Stage
 
     enc = ENCODERS.get("sd15").build("tiny", seed=0)  # its own: traces and processors are per instance
     x = frames(3)
@@ -203,7 +203,7 @@ def test_sd_traced_inference_equals_eager_and_skips_the_up_blocks(monkeypatch):
         c = ctx[:1].detach().clone().requires_grad_(True)
         enc.features(z_eager[:1], c).sum().backward()
         assert c.grad is not None and c.grad.abs().sum() > 0
-    assert isinstance(enc._wrappers[_BlockFeatures], _BlockFeatures)
+    assert isinstance(enc._stages["noised_block_features"], _Stage)
 
 
 def test_sd_traces_step_aside_for_attention_capture_and_fine_tuning():
