@@ -12,11 +12,14 @@ from suites.render import RENDER_SETTINGS
 def frames_key(spec, episode: Episode, size: int) -> dict:
     from bench.io import arrays_checksum
 
-    return {
+    key = {
         "task": spec.name, "seed": episode.seed, "states": arrays_checksum({"s": episode.states}),
         "camera": spec.camera, "orientation": spec.orientation, "size": size, "render": RENDER_SETTINGS,
         "mujoco": package_versions()["mujoco"],
     }
+    if getattr(episode, "images", None) is not None:  # imported frames are the content (bench/demo_source.py)
+        key["images"] = arrays_checksum({"images": episode.images})
+    return key
 
 
 def render_episode(spec, env, episode: Episode, size: int) -> np.ndarray:

@@ -66,6 +66,9 @@ class Profile:
     #: Episodes stepped in lockstep (one encoder batch).  Results depend on this grouping (batched float
     #: math), never on ``eval_workers``: groups are fixed, workers only share them out.
     eval_batch: int = 5
+    #: Where the training demonstrations come from: "generated" (this bench's experts, data/demos/) or
+    #: "imported" (CortexBench episodes from `bench demos import`, frames kept; bench/demo_source.py).
+    demo_source: Literal["generated", "imported"] = "generated"
 
     def demos_for(self, suite: str) -> int:
         return int(self.demos[suite])

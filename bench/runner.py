@@ -78,11 +78,11 @@ def _base_record(cfg: RunConfig) -> dict[str, Any]:
 def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool = False,
             video_episodes: int = 0, eval_workers: int | None = None) -> dict[str, Any]:
     """Run ``cfg`` to completion (resuming a checkpoint if one exists) and return the ok record."""
-    from suites.demos import load_demos
+    from bench.demo_source import run_demos
 
     t_start = time.time()
     record = _base_record(cfg)
-    demos = load_demos(cfg.task.name, cfg.profile.demos_for(cfg.task.suite))
+    demos = run_demos(cfg)  # profile.demo_source: generated here, or imported CortexBench episodes
     record["demos"] = {"checksum": demos.checksum(), "count": len(demos.episodes),
                        "seeds": [e.seed for e in demos.episodes], "expert": demos.meta.get("expert", {})}
     torch.manual_seed(cfg.seed)

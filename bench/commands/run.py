@@ -20,6 +20,9 @@ def add_parser(sub):
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a setting, e.g. --set profile.epochs=10 --set encoder.timestep=100")
     p.add_argument("--config", help="a JSON/YAML file of {section: {key: value}} overrides")
+    p.add_argument("--demos", choices=("generated", "imported"), default=None,
+                   help="training demonstrations: generated (default, this bench's experts) or imported "
+                        "(CortexBench episodes from `bench demos import`, frames kept); = --set profile.demo_source=...")
     p.add_argument("--results-dir", default="results")
     p.add_argument("--force", action="store_true", help="redo runs whose record exists")
     p.add_argument("--video", type=int, default=0, metavar="N", help="write videos of N episodes of the last evaluation")
@@ -65,11 +68,14 @@ def collect_overrides(args) -> dict:
 
     overrides = load_config_file(args.config) if args.config else {}
     overrides.update(parse_assignments(args.set))
+    if getattr(args, "demos", None):
+        overrides["profile.demo_source"] = args.demos
     return overrides
 
 
 def run(args) -> int:
     from bench.build import get_method, method_for, resolve_run
+    from bench.demo_source import check_source
     from bench.profiles import get_profile
     from bench.runner import run_one
 
@@ -82,7 +88,7 @@ def run(args) -> int:
     overrides = collect_overrides(args)
     seeds = parse_seeds(args.seeds, profile.seeds)
     for task in tasks:  # validate every run before doing any work
-        resolve_run(task, method, seeds[0], args.profile, overrides)
+        check_source(resolve_run(task, method, seeds[0], args.profile, overrides))
     failed = []
     user_errors = []
     for task in tasks:
