@@ -282,6 +282,29 @@ def attention_figure(frames: torch.Tensor, result: AttentionResult, rows: list[t
     return Path(path)
 
 
+# -- softmax weights or the raw scores before it (the paper's Fig. A) ------------------------------------
+#: "softmax": the attention weights (rows sum to 1 over the tokens); "pre-softmax": the raw scores
+#: q.k / sqrt(d) of the same heads and modules, averaged the same way; "both": each row twice, weights then
+#: scores (Fig. A shows <bos> and <eos> both ways).
+SCORE_KINDS = ("softmax", "pre-softmax", "both")
+
+
+def shown_maps(result: AttentionResult, rows: list[tuple[str, list[int]]], kind: str):
+    """(result whose ``maps`` are what the figure shows, its rows) for a ``SCORE_KINDS`` entry."""
+    import dataclasses
+
+    if kind == "softmax":
+        return result, rows
+    if result.scores is None:
+        raise RuntimeError("pre-softmax scores were not kept (cross_attention(keep_scores=True))")
+    if kind == "pre-softmax":
+        return dataclasses.replace(result, maps=result.scores), [(f"{label} (pre-softmax)", pos) for label, pos in rows]
+    t = result.maps.shape[1]  # both: scores appended after the weights along the token axis
+    both = dataclasses.replace(result, maps=torch.cat([result.maps, result.scores], dim=1))
+    return both, [r for label, pos in rows
+                  for r in ((f"{label} (softmax)", pos), (f"{label} (pre-softmax)", [p + t for p in pos]))]
+
+
 # -- a figure for a run (what `bench attention` calls) ---------------------------------------------------
 def checkpoint_for(run: str | Path) -> Path:
     """A checkpoint path from ``--run``: the checkpoint itself, or the record JSON of the run."""
@@ -345,11 +368,15 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
 def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str = "tiny",
                overrides: dict | None = None, run: str | None = None, columns: int = 6, episode: int = 0,
                visual_tokens: Sequence[int] | None = None, words: Sequence[str] | None = None,
-               out: str | Path | None = None, resolution: int | None = None) -> tuple[Path, list[str]]:
-    """Capture the run's attention on one demo episode and write the PNG; returns its path and notes."""
+               out: str | Path | None = None, resolution: int | None = None,
+               scores: str = "softmax") -> tuple[Path, list[str]]:
+    """Capture the run's attention on one demo episode and write the PNG; returns its path and notes.
+    ``scores``: what the maps show (``SCORE_KINDS``; the paper's Fig. A puts both side by side)."""
     from bench.frames import demo_frames
     from suites.demos import DemoSet
 
+    if scores not in SCORE_KINDS:
+        raise_user(f"unknown --scores {scores!r}", f"choose from {', '.join(SCORE_KINDS)}")
     notes: list[str] = []
     cfg, demos, encoder, condition, trained = load_run(task, method, seed, profile, overrides, run, notes)
     if not 0 <= episode < len(demos.episodes):
@@ -358,11 +385,15 @@ def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str
     ep_frames = torch.from_numpy(demo_frames(cfg.task, DemoSet(demos.task, [ep], demos.meta), cfg.profile.image_size))
     times = choose_times(len(ep_frames), columns)
     frames = ep_frames[times]
-    result = cross_attention(encoder, condition, frames, resolution=resolution)
-    rows = default_rows(result, visual_tokens=visual_tokens, words=words)
+    result = cross_attention(encoder, condition, frames, resolution=resolution, keep_scores=scores != "softmax")
+    result, rows = shown_maps(result, default_rows(result, visual_tokens=visual_tokens, words=words), scores)
     if out is None:
-        out = Path("results") / "figures" / "attention" / f"{cfg.profile.name}-{cfg.task.name}-{cfg.method.name}-seed{cfg.seed}.png"
+        suffix = "" if scores == "softmax" else f"-{scores}"
+        out = Path("results") / "figures" / "attention" / \
+            f"{cfg.profile.name}-{cfg.task.name}-{cfg.method.name}-seed{cfg.seed}{suffix}.png"
     untrained = not trained and not condition.static
     title = f"{cfg.task.name} / {cfg.method.label or cfg.method.name} ({cfg.profile.name}, seed {cfg.seed}" + \
-            (", untrained" if untrained else "") + f", episode {episode})"
+            (", untrained" if untrained else "") + f", episode {episode})" + \
+            {"softmax": "", "pre-softmax": ": pre-softmax scores q.k/sqrt(d)",
+             "both": ": softmax weights and pre-softmax scores"}[scores]
     return attention_figure(frames, result, rows, out, times=times, title=title), notes

@@ -8,7 +8,9 @@ def add_parser(sub):
     p = sub.add_parser(
         "attention", help="plot the U-Net's cross-attention maps per token over a demo episode",
         description="Examples: bench attention --task relocate --method orca --run results/checkpoints/...pt; "
-                    "bench attention --task button-press-topdown --method text-caption (tiny models, no run)")
+                    "bench attention --task button-press-topdown --method text-caption (tiny models, no run); "
+                    "bench attention --task relocate --method scr --scores both (Fig. A: <bos>/<eos> weights and "
+                    "pre-softmax scores)")
     p.add_argument("--task", help="a task (taken from the run when --run is given)")
     p.add_argument("--method", help="an SD-based method (taken from the run when --run is given)")
     p.add_argument("--run", help="a run's checkpoint (results/checkpoints/...pt) or its record JSON; "
@@ -23,6 +25,9 @@ def add_parser(sub):
     p.add_argument("--words", help="text conditions: words to show, e.g. button,press (default: content words)")
     p.add_argument("--resolution", type=int, default=None, help="map side the layers are averaged at "
                                                                   "(default: the largest, the latent grid)")
+    p.add_argument("--scores", default="softmax", choices=("softmax", "pre-softmax", "both"),
+                   help="what the maps show: softmax weights (default), pre-softmax scores q.k/sqrt(d) (the raw "
+                        "attention scores of the paper's Fig. A), or both, row by row")
     p.add_argument("--out", help="PNG path (default results/figures/attention/<profile>-<task>-<method>-seed<s>.png)")
     return p
 
@@ -47,7 +52,7 @@ def run(args) -> int:
         run=args.run, columns=args.columns, episode=args.episode,
         visual_tokens=_ints(args.visual_tokens, "--visual-tokens"),
         words=[w.strip() for w in args.words.split(",") if w.strip()] if args.words else None,
-        out=args.out, resolution=args.resolution)
+        out=args.out, resolution=args.resolution, scores=args.scores)
     for note in notes:
         print(f"note: {note}")
     print(path)
