@@ -97,7 +97,12 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise UserError(f"config file {str(path)!r} not found", "give the path of a .json or .yaml file")
-    text = path.read_text()
+    if not path.is_file():
+        raise UserError(f"config file {str(path)!r} is a folder, not a file", "give the path of a .json or .yaml file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read config file {str(path)!r}: {e}", "give a readable .json or .yaml text file") from e
     try:
         if path.suffix in (".yaml", ".yml"):
             import yaml

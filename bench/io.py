@@ -6,7 +6,9 @@ import hashlib
 import io
 import json
 import os
+import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -28,6 +30,43 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def warn(message: str) -> None:
+    """One line on stderr: something was wrong, the bench dealt with it and goes on."""
+    print(f"bench: warning: {message}", file=sys.stderr, flush=True)
+
+
+def set_aside(path: str | Path, reason: str, why: str = "") -> Path:
+    """Move ``path`` to ``<path>.<reason>-<UTC time>`` (kept for inspection, never read again) and say so in
+    one line naming both files; returns the new path."""
+    path = Path(path)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    target = path.with_name(f"{path.name}.{reason}-{stamp}")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.{reason}-{stamp}-{n}")
+        n += 1
+    os.replace(path, target)
+    warn(f"{path} {why or reason}; moved it to {target.name}")
+    return target
+
+
+def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
+    """Create ``path`` if needed and write (then delete) a file in it: an unwritable results folder is
+    found before a run starts, not after hours of training."""
+    from bench.errors import UserError
+
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UserError(f"{what} {str(path)!r} is not writable: {e.strerror or e}",
+                        "give a folder you can write to (or fix its permissions)") from e
+    return path
 
 
 def _umask() -> int:

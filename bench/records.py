@@ -95,3 +95,50 @@ def iter_records(results_dir: str | Path, profile: str | None = None, status: st
         if status is None or rec["status"] == status:
             rec["_path"] = str(path)
             yield rec
+
+
+def profile_records(results_dir: str | Path, label: str, status: str | None = None) -> list[dict[str, Any]]:
+    """Every record of one profile label (``tiny``, ``paper`` or an override label ``tiny-1a2b3c4d``), one per
+    (task, method, seed), each with ``_path``; what tables read.
+
+    A record that cannot be read (not JSON, wrong schema) is reported in one line naming the file and
+    skipped: it cannot stop tables it is no part of.  Copies of one run's record collapse to one; two
+    different records claiming the same (task, method, seed) are refused, naming both files.
+    """
+    from bench.io import warn
+
+    root = Path(results_dir) / "runs" / label
+    kept: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for path in sorted(root.rglob("seed*.json")):
+        try:
+            rec = read_record(path)
+        except UserError as e:
+            warn(f"skipping unreadable record {path}: {e.problem}")
+            continue
+        if status is not None and rec["status"] != status:
+            continue
+        key = (rec["task"], rec["method"], rec["seed"])
+        other = kept.get(key)
+        if other is not None:
+            if rec == {k: v for k, v in other.items() if k != "_path"}:
+                continue
+            raise UserError(f"two different records for {key[0]} / {key[1]} / seed {key[2]} under profile {label!r}: "
+                            f"{other['_path']} and {path}",
+                            "delete the one that is not the run's (its place is runs/<profile>/<suite>/<task>/<method>/"
+                            "seed<k>.json)")
+        rec["_path"] = str(path)
+        kept[key] = rec
+    return list(kept.values())
+
+
+def check_profile_label(results_dir: str | Path, label: str) -> str:
+    """``label`` if it is a profile or has records under ``<results>/runs/`` (override labels such as
+    ``tiny-1a2b3c4d`` exist only there); else UserError listing the labels that do."""
+    from bench.errors import unknown_name
+    from bench.profiles import PROFILES
+
+    runs = Path(results_dir) / "runs"
+    if label in PROFILES or (runs / label).is_dir():
+        return label
+    have = sorted({*PROFILES, *(p.name for p in runs.iterdir() if p.is_dir())} if runs.is_dir() else PROFILES)
+    raise unknown_name("profile", label, have, hint=f"labels with records are the folders of {runs}")

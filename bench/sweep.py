@@ -21,7 +21,6 @@ from typing import Any, Callable, Literal, Sequence
 
 from bench.errors import UserError, unknown_name
 from bench.grids import Grid, resolve
-from bench.records import record_path
 
 LAUNCHERS = ("local", "slurm", "ray")
 RunFn = Callable[..., dict]
@@ -42,8 +41,21 @@ class RunSpec:
     def key(self) -> str:
         return f"{self.task}/{self.method}/seed{self.seed}"
 
+    def config(self):
+        """The run's resolved config (weights not looked for); UserError for settings it rejects."""
+        from bench.build import resolve_run
+
+        return resolve_run(self.task, self.method, self.seed, self.profile, dict(self.overrides) or None,
+                           check_weights=False)
+
+    def run_key(self):
+        """The run's identity (``bench.runkey``): the same record path the runner writes."""
+        from bench.runkey import RunKey
+
+        return RunKey.of(self.config(), self.results_dir)
+
     def path(self) -> Path:
-        return record_path(self.results_dir, self.profile, self.suite, self.task, self.method, self.seed)
+        return self.run_key().record
 
 
 @dataclass(frozen=True)
@@ -174,19 +186,17 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
 
 
 def _has_ok_record(spec: RunSpec) -> bool:
-    from bench.runner import current_ok_record, record_is_current
+    """Whether the run's record (at its run key's path) is ok and made with what its settings resolve to
+    today: the runner's own skip check (``bench.runner.current_ok_record``)."""
+    from bench.runner import current_ok_record
 
-    record = current_ok_record(spec.path())
-    if record is None or "config" not in record:  # no config: not made by the bench's runner
-        return record is not None
-    from bench.build import resolve_run
-
-    try:  # made by the runner: still what these settings resolve to?
-        cfg = resolve_run(spec.task, spec.method, spec.seed, spec.profile, dict(spec.overrides) or None,
-                          check_weights=False)
+    try:
+        cfg = spec.config()
     except UserError:
         return False
-    return record_is_current(record, cfg)
+    from bench.runkey import RunKey
+
+    return current_ok_record(RunKey.of(cfg, spec.results_dir).record, cfg) is not None
 
 
 # --- one run, in whatever process runs it ----------------------------------------------------------------
@@ -449,10 +459,16 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     names = tuple(t if isinstance(t, str) else t.name for t in tables)
     skipped = [Outcome(s, "skipped") for s in p.skipped]
     if dry_run:
+        for s in p.skipped:
+            log(f"skip {s.key} (ok record exists)")
         for s in p.runs:
             log(f"would run {s.key}")
         return Summary(names, launcher, profile, seeds, tuple(skipped), p.unavailable, time.time() - t0,
                        p.invalid, would_run=p.runs, dry_run=True)
+    if p.runs:
+        from bench.io import check_writable_dir
+
+        check_writable_dir(results_dir, "--results-dir")
     jobs = jobs or available_cores()
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
         + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {threads_per_job(jobs)} threads"

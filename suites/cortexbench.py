@@ -47,10 +47,98 @@ _BUILTINS = {"dict", "list", "tuple", "set", "frozenset", "int", "float", "compl
 _OTHER = {("collections", "OrderedDict"), ("_codecs", "encode")}
 
 
+#: Bytes the callables a pickle may call can allocate from a size they are given (``bytearray(N)``,
+#: ``list(range(N))``, an array of shape N), beyond the size of the pickle itself: arrays and strings a
+#: real demo file holds are copies of bytes in the file, so a CortexBench pickle needs almost none of it.
+ALLOCATION_SLACK = 64 << 20
+
+
+class _Budget:
+    """Bytes that calls made by the pickle may still allocate; refuses a call before it allocates."""
+
+    def __init__(self, total: int):
+        self.left = int(total)
+
+    def spend(self, nbytes: int, what: str) -> None:
+        if nbytes > self.left:
+            raise UserError(f"the pickle asks {what} to allocate {nbytes:,} bytes, more than the file could "
+                            f"hold ({self.left:,} left of the allowance)",
+                            "this is not a CortexBench demonstration file (or it was tampered with)")
+        self.left -= nbytes
+
+
+def _length(x: Any) -> int:
+    if isinstance(x, bool):
+        return 0
+    if isinstance(x, int):
+        return x
+    try:
+        return len(x)
+    except TypeError:
+        return 0  # not sized: an iterator of allowed objects is bounded by the pickle itself
+
+
+class _Bounded:
+    """An allowed callable whose allocation is charged to the budget before it runs."""
+
+    def __init__(self, fn, budget: _Budget, cost):
+        self.fn, self.budget, self.cost = fn, budget, cost
+
+    def __call__(self, *args, **kwargs):
+        args = tuple(a.fn if isinstance(a, _Bounded) else a for a in args)
+        self.budget.spend(max(0, int(self.cost(*args, **kwargs))), getattr(self.fn, "__name__", "a call"))
+        return self.fn(*args, **kwargs)
+
+
+def _sequence_cost(*args, **kwargs) -> int:  # bytearray(N), bytes(N), list(range(N)), set(...), ...
+    return 8 * sum(_length(a) for a in args) if args else 0
+
+
+def _bytes_cost(*args, **kwargs) -> int:
+    return _length(args[0]) if args and not isinstance(args[0], str) else sum(len(a) for a in args if isinstance(a, str))
+
+
+def _array_cost(subtype=None, shape=(), dtype=None, *rest, **kwargs) -> int:  # _reconstruct, ndarray(shape)
+    import numpy as _np
+
+    dims = shape if isinstance(shape, (tuple, list)) else (shape,)
+    n = 1
+    for d in dims:
+        n *= max(0, int(d))
+    try:
+        itemsize = _np.dtype(dtype if dtype is not None else float).itemsize
+    except TypeError:
+        itemsize = 8
+    return n * max(1, itemsize)
+
+
+def _scalar_cost(dtype=None, *rest, **kwargs) -> int:
+    return int(getattr(dtype, "itemsize", 0) or 0)
+
+
+_COSTS = {"bytearray": _bytes_cost, "bytes": _bytes_cost, "str": lambda *a, **k: 4 * sum(_length(x) for x in a[:1]),
+          "list": _sequence_cost, "tuple": _sequence_cost, "set": _sequence_cost, "frozenset": _sequence_cost,
+          "dict": _sequence_cost, "_reconstruct": lambda subtype, shape, dtype, *r: _array_cost(subtype, shape, dtype),
+          "ndarray": lambda shape=(), dtype=float, *r, **k: _array_cost(None, shape, dtype),
+          "scalar": _scalar_cost}
+
+
 class SafeUnpickler(pickle.Unpickler):
-    """Unpickler that resolves only numpy array reconstruction and plain builtins."""
+    """Unpickler that resolves only numpy array reconstruction and plain builtins, each allocation they
+    make from a size in the file charged to a budget (the file's size plus ``ALLOCATION_SLACK``)."""
+
+    def __init__(self, file, budget: int | None = None):
+        super().__init__(file)
+        self.budget = _Budget(ALLOCATION_SLACK if budget is None else budget)
 
     def find_class(self, module: str, name: str) -> Any:
+        fn = self._resolve(module, name)
+        cost = _COSTS.get(name)
+        return _Bounded(fn, self.budget, cost) if cost is not None else fn
+
+    def _resolve(self, module: str, name: str) -> Any:
+        if module == "__builtin__":  # how protocol <= 2 names builtins (the default unpickler maps it too)
+            module = "builtins"
         if (module, name) in _NUMPY_GLOBALS:
             import importlib
 
@@ -75,9 +163,24 @@ class SafeUnpickler(pickle.Unpickler):
         )
 
 
-def safe_load(data: bytes) -> Any:
+def _check_declared_sizes(data: bytes) -> None:
+    """Walk the opcodes without running them: every length the file declares (BINBYTES8, BYTEARRAY8, ...)
+    must be backed by that many bytes.  The C unpickler allocates a declared length before reading it, so a
+    20-byte file declaring 8 GB would otherwise allocate 8 GB first."""
+    import pickletools
+
     try:
-        return SafeUnpickler(io.BytesIO(data)).load()
+        for _ in pickletools.genops(io.BytesIO(data)):
+            pass
+    except Exception as e:  # noqa: BLE001 - truncated data, a length past the end, an unknown opcode
+        raise UserError(f"could not read the pickle: {type(e).__name__}: {e}",
+                        "check that the file is a complete CortexBench .pickle") from e
+
+
+def safe_load(data: bytes) -> Any:
+    _check_declared_sizes(data)
+    try:
+        return SafeUnpickler(io.BytesIO(data), budget=len(data) + ALLOCATION_SLACK).load()
     except UserError:
         raise
     except Exception as e:  # noqa: BLE001 - truncated or corrupt pickle

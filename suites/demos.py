@@ -84,9 +84,18 @@ class DemoSet:
         if not path.exists():
             raise UserError(f"no demonstrations at {str(path)!r}",
                             f"generate them with `bench demos --task {path.stem}`")
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        try:  # a truncated or foreign file: one line naming it, never a zipfile traceback
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        except Exception as e:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, JSONDecodeError
+            raise UserError(f"cannot read demonstrations {str(path)!r}: {type(e).__name__}: {e}",
+                            f"regenerate them with `bench demos --task {path.stem} --force` "
+                            "(or restore the committed file with git)") from e
+        missing = [k for k in ("seeds", "lengths", *cls.ARRAYS) if k not in arrays]
+        if missing:
+            raise UserError(f"demonstrations {str(path)!r} lack {', '.join(missing)}",
+                            f"regenerate them with `bench demos --task {path.stem} --force`")
         if verify and meta.get("checksum") and arrays_checksum(arrays) != meta["checksum"]:
             raise UserError(f"demonstrations {str(path)!r} do not match their checksum",
                             f"regenerate them with `bench demos --task {path.stem} --force`")

@@ -122,3 +122,51 @@ def test_cli_refuses_malicious_file_with_one_line(demos_dir, capsys):
     assert err[0].startswith("bench: error: refused to load global") and len(err) == 2
     assert not marker.exists()
     assert not (demos_dir / "demos" / "imported" / "reacher-easy.npz").exists()
+
+
+def _reduce_pickle(module: str, name: str, arg: bytes) -> bytes:
+    """A protocol-2 pickle calling ``module.name(arg)``: GLOBAL, the argument, TUPLE1, REDUCE, STOP."""
+    return b"\x80\x02c" + module.encode() + b"\n" + name.encode() + b"\n" + arg + b"\x85R."
+
+
+@pytest.mark.parametrize("raw,what", [
+    # bytearray(2**40): 30 bytes asking for a terabyte (before: 1.15 GB taken for 2**30 before anything ran).
+    (_reduce_pickle("builtins", "bytearray", b"\x8a\x06\x00\x00\x00\x00\x00\x01"), "bytearray"),
+    (_reduce_pickle("builtins", "bytes", b"J\x00\x00\x00\x40"), "bytes"),
+    # list(range(2**30)): range is lazy, the list is not.
+    (b"\x80\x02cbuiltins\nlist\ncbuiltins\nrange\nJ\x00\x00\x00\x40\x85R\x85R.", "list"),
+    # An array of shape (2**40,) from numpy's own reconstruction helper.
+    (b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\n\x8a\x06\x00\x00\x00\x00\x00\x01\x85"
+     b"C\x01b\x87R.", "_reconstruct"),
+])
+def test_allocations_a_pickle_asks_for_are_bounded_before_they_happen(raw, what):
+    import resource
+    import time
+
+    assert len(raw) < 80
+    t0 = time.time()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(UserError, match=f"asks {what} to allocate") as e:
+        safe_load(raw)
+    assert "bytes" in e.value.problem and time.time() - t0 < 1
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000  # KiB: nothing was allocated
+
+
+def test_a_declared_length_past_the_end_is_refused_before_allocating():
+    import struct
+
+    # BINBYTES8 declaring 8 GiB followed by 3 bytes: the C unpickler would allocate the 8 GiB first.
+    raw = b"\x80\x04\x8e" + struct.pack("<Q", 8 << 30) + b"abc."
+    with pytest.raises(UserError, match="could not read the pickle"):
+        safe_load(raw)
+    with pytest.raises(UserError, match="could not read the pickle"):
+        safe_load(pickle.dumps(_paths())[:-40])  # a truncated real file
+
+
+def test_bounds_leave_real_files_alone():
+    paths = _paths(n=3, hw=16)
+    for protocol in (2, 4, 5):
+        back = safe_load(pickle.dumps(paths, protocol=protocol))
+        np.testing.assert_array_equal(back[2]["images"], paths[2]["images"])
+    assert safe_load(pickle.dumps([bytearray(b"ab"), {1, 2}, frozenset({3}), np.float32(2.5), (1, 2)],
+                                  protocol=2)) == [bytearray(b"ab"), {1, 2}, frozenset({3}), np.float32(2.5), (1, 2)]

@@ -14,6 +14,7 @@ from bench.cli import main
 from bench.grids import Grid, Group, Row
 from bench.records import read_record, record_path, write_record
 from bench.registry import TASKS
+from bench.runkey import RunKey
 
 # A tiny grid of registered MetaWorld tasks and methods, plus one method no module registers.  Not put in
 # GRIDS (that would leak into other tests): sweeps take Grid objects as well as names.
@@ -27,14 +28,18 @@ RAISE_ENV = "BENCH_TEST_SWEEP_RAISE"  # "task/method/seed" for which the stand-i
 
 
 def fake_run(task, method, seed, profile="tiny", overrides=None, results_dir="results", force=False):
-    """Stand-in for bench.runner.run_one: writes a schema-valid record (ok or failed) and returns it."""
+    """Stand-in for bench.runner.run_one, for launcher mechanics (failures, raises, which process ran what):
+    writes a schema-valid record (ok or failed) where the run key puts the run's record, and returns it.
+    The real runner goes through the sweep in test_real_runner_sweep_with_set_skips_the_second_time."""
     key = f"{task}/{method}/{seed}"
     if key == os.environ.get(RAISE_ENV):
         raise RuntimeError("stand-in raised")
     suite = TASKS.get(task).suite
-    path = record_path(results_dir, profile, suite, task, method, seed)
+    run_key = RunKey.resolve(task, method, seed, profile, overrides, results_dir)
+    path = run_key.record
     rec = {
-        "schema": 1, "status": "ok", "task": task, "suite": suite, "method": method, "seed": seed, "profile": profile,
+        "schema": 1, "status": "ok", "task": task, "suite": suite, "method": method, "seed": seed,
+        "profile": run_key.label,
         "metric": {"name": "success rate (%)", "rule": "stand-in"},
         "protocol": {"demos": 1, "epochs": 1, "eval_every": 1, "eval_episodes": 1, "metric_rule": "stand-in",
                      "camera": "c", "image_size": 8, "history": 1},
@@ -59,8 +64,8 @@ def env(monkeypatch):
     return monkeypatch
 
 
-def _status(results: Path, task: str, method: str, seed: int) -> str:
-    return read_record(record_path(results, "tiny", "metaworld", task, method, seed))["status"]
+def _status(results: Path, task: str, method: str, seed: int, overrides: dict | None = None) -> str:
+    return read_record(RunKey.resolve(task, method, seed, "tiny", overrides, results).record)["status"]
 
 
 def test_plan_expands_skips_and_names_the_unavailable(tmp_path):
@@ -111,14 +116,16 @@ def test_plan_reports_invalid_settings_per_run_and_fails_when_nothing_can_start(
 def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     lines: list[str] = []
     t0 = time.time()
+    ov = {"profile.epochs": 1}
     s = sw.sweep([GRID], "local", seeds=(0, 1), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
-                 overrides={"profile.epochs": 1})
+                 overrides=ov)
     assert time.time() - t0 < 60
     assert len(s.by_status("done")) == 7 and len(s.by_status("failed")) == 1 and not s.by_status("skipped")
     assert not s.ok
-    assert _status(tmp_path, "hammer", "scr", 1) == "failed"  # recorded as failed, the others completed
-    assert _status(tmp_path, "hammer", "state-oracle", 1) == "ok"
-    rec = read_record(record_path(tmp_path, "tiny", "metaworld", "assembly", "scr", 0))
+    assert _status(tmp_path, "hammer", "scr", 1, ov) == "failed"  # recorded as failed, the others completed
+    assert _status(tmp_path, "hammer", "state-oracle", 1, ov) == "ok"
+    rec = read_record(RunKey.resolve("assembly", "scr", 0, "tiny", ov, tmp_path).record)
+    assert rec["profile"].startswith("tiny-")  # a result-changing override: its own profile label
     assert rec["worker_pid"] != os.getpid()  # ran in a pool worker
     assert rec["omp_threads"] == str(sw.threads_per_job(2))  # jobs x threads <= cores
     assert rec["overrides"] == {"profile.epochs": 1}
@@ -129,11 +136,16 @@ def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     assert any(line.startswith("[8/8]") for line in lines)
 
     # Rerun: ok records are skipped, the failed run is retried (and fails again: it is still reported).
-    s2 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lines.append)
+    s2 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
+                  overrides=ov)
     assert len(s2.by_status("skipped")) == 7 and [o.spec.key for o in s2.by_status("failed")] == ["hammer/scr/seed1"]
     env.delenv(FAIL_ENV)
-    s3 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, run_fn=fake_run, log=lines.append)
+    s3 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
+                  overrides=ov)
     assert s3.ok and [o.spec.key for o in s3.by_status("done")] == ["hammer/scr/seed1"]
+    # Without the override these are other runs (the profile's own): none of them is skipped.
+    plain = sw.plan([GRID], "tiny", (0, 1), tmp_path)
+    assert len(plain.runs) == 8 and not plain.skipped
 
 
 def test_local_groups_keep_seeds_together_and_spread_tasks():

@@ -18,37 +18,50 @@ def add_parser(sub):
 
 
 def checkpoint_for(path: Path) -> Path:
-    if path.suffix == ".pt":
-        return path
-    parts = list(path.parts)
-    if "runs" not in parts:
-        raise UserError(f"{str(path)!r} is not under a results/runs folder", "give the record or checkpoint path")
-    i = len(parts) - 1 - parts[::-1].index("runs")
-    return Path(*parts[:i], "checkpoints", *parts[i + 1:]).with_suffix(".pt")
+    """A checkpoint as it is; a record -> its run key's final checkpoint (``bench.runkey``)."""
+    from bench.runkey import checkpoint_for as key_checkpoint
+
+    return key_checkpoint(path)
 
 
 def load_saved_agent(run: str):
-    """-> (config, agent, checkpoint) rebuilt from a record or checkpoint path."""
+    """-> (config, agent, checkpoint, spec) rebuilt from a record or checkpoint path; UserError naming the
+    file for anything unreadable or not a finished run's."""
+    from bench.checkpoint import load_final
     from bench.evaluate import AgentSpec, rebuild_agent
-    from bench.io import load_torch
+    from bench.records import read_record
 
     path = Path(run)
     if not path.exists():
         raise UserError(f"no run at {run!r}", "give a record under results/runs or a checkpoint under results/checkpoints")
+    if path.is_dir():
+        raise UserError(f"{run!r} is a folder", "give a record (runs/.../seed<k>.json) or a checkpoint (.pt)")
+    if path.suffix == ".json":
+        rec = read_record(path)
+        if rec["status"] != "ok":
+            raise UserError(f"run {run!r} failed, so it has no trained state to evaluate",
+                            "rerun it with `bench run ... --force`")
     ck_path = checkpoint_for(path)
     if not ck_path.exists():
         raise UserError(f"run {run!r} has no checkpoint at {str(ck_path)!r}", "rerun it with `bench run ... --force`")
-    ck = load_torch(ck_path)
+    ck = load_final(ck_path)
     spec = AgentSpec(ck["task"], ck["method"], ck["seed"], ck["profile"], ck["overrides"],
                      tuple(ck["feature_shape"]), ck["action_dim"], ck.get("condition_extra", {}))
     cfg, agent = rebuild_agent(spec)
-    agent.load_trainable_state(ck["agent"])
+    try:
+        agent.load_trainable_state(ck["agent"])
+    except (RuntimeError, KeyError, ValueError) as e:
+        raise UserError(f"checkpoint {str(ck_path)!r} does not fit the agent its settings build today: "
+                        f"{str(e).splitlines()[0][:200]}", "rerun the run with `bench run ... --force`") from e
     return cfg, agent, ck, spec
 
 
 def run(args) -> int:
     from bench.evaluate import Evaluator, write_video
 
+    for flag, value, least in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1), ("--video", args.video, 0)):
+        if value is not None and value < least:
+            raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
     cfg, agent, ck, spec = load_saved_agent(args.run)
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
     with Evaluator(agent, cfg, spec, args.workers) as evaluator:
@@ -59,7 +72,7 @@ def run(args) -> int:
         if frames is not None:
             print("video:", write_video(out_dir / f"{cfg.task.name}_{cfg.method.name}_seed{cfg.seed}_ep{ep['seed']}.mp4", frames))
     mean = sum(e["metric"] for e in eps) / len(eps)
-    print(json.dumps({"task": cfg.task.name, "method": cfg.method.name, "seed": cfg.seed, "profile": cfg.profile.name,
+    print(json.dumps({"task": cfg.task.name, "method": cfg.method.name, "seed": cfg.seed, "profile": ck.get("label", cfg.profile.name),
                       "episodes": len(eps), "mean": mean, "metric": cfg.task.metric_name(),
                       "per_episode": [e["metric"] for e in eps]}))
     return 0

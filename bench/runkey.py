@@ -1,0 +1,109 @@
+"""A run's identity, computed in one place: the profile label and every path a run owns.
+
+A run is (task, method, seed, profile label).  The label is the profile's name, plus a hash of any
+result-changing overrides (``tiny-1a2b3c4d``), so runs with other settings never share a record with
+(and are never skipped as) the profile's own runs.  The runner, the sweep's plan, ``bench eval``,
+``bench attention`` and ``bench table`` all find a run's files through ``RunKey``:
+
+    <results>/runs/<label>/<suite>/<task>/<method>/seed<k>.json          record
+    <results>/checkpoints/<label>/<suite>/<task>/<method>/seed<k>.pt     final trained state
+    <results>/checkpoints/<label>/.../seed<k>.partial.pt                 resume point (deleted at the end)
+    <results>/videos/<label>/<task>/<method>/seed<k>_ep<e>.mp4           videos
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bench.errors import UserError
+
+
+def profile_label(cfg) -> str:
+    """The profile's name, plus a hash of the overrides that change results (logging never does)."""
+    from bench.io import stable_hash
+
+    changed = {k: v for k, v in cfg.overrides().items() if not k.startswith("logging.")}
+    return cfg.profile.name if not changed else f"{cfg.profile.name}-{stable_hash(changed, 8)}"
+
+
+@dataclass(frozen=True)
+class RunKey:
+    results_dir: Path
+    label: str
+    suite: str
+    task: str
+    method: str
+    seed: int
+
+    @classmethod
+    def of(cls, cfg, results_dir: str | Path = "results") -> "RunKey":
+        """The key of a resolved ``bench.build.RunConfig``."""
+        return cls(Path(results_dir), profile_label(cfg), cfg.task.suite, cfg.task.name, cfg.method.name, int(cfg.seed))
+
+    @classmethod
+    def resolve(cls, task: str, method: str, seed: int, profile: str = "tiny", overrides: dict | None = None,
+                results_dir: str | Path = "results") -> "RunKey":
+        """The key of a run given by names (resolves its config; weights are not looked for)."""
+        from bench.build import resolve_run
+
+        return cls.of(resolve_run(task, method, seed, profile, overrides, check_weights=False), results_dir)
+
+    @classmethod
+    def from_record_path(cls, path: str | Path) -> "RunKey":
+        """The key of the run whose record is at ``path`` (``<results>/runs/<label>/<suite>/<task>/<method>/
+        seed<k>.json``); UserError for a path that is not a run's record place."""
+        path = Path(path)
+        parts = path.parts
+        if len(parts) < 6 or parts[-6] != "runs" or not (path.name.startswith("seed") and path.suffix == ".json"):
+            raise UserError(f"{str(path)!r} is not a run's record path",
+                            "give <results>/runs/<profile>/<suite>/<task>/<method>/seed<k>.json")
+        try:
+            seed = int(path.stem[len("seed"):])
+        except ValueError as e:
+            raise UserError(f"{str(path)!r} does not name a seed", "records are named seed<k>.json") from e
+        return cls(path.parents[5], parts[-5], parts[-4], parts[-3], parts[-2], seed)
+
+    @property
+    def profile_base(self) -> str:
+        return self.label.split("-", 1)[0] if "-" in self.label and _is_hash(self.label.split("-", 1)[1]) else self.label
+
+    @property
+    def name(self) -> str:
+        """``<label>/<task>/<method>/seed<k>``: the run in logs, trackers and messages."""
+        return f"{self.label}/{self.task}/{self.method}/seed{self.seed}"
+
+    def _rel(self) -> Path:
+        return Path(self.label) / self.suite / self.task / self.method
+
+    @property
+    def record(self) -> Path:
+        return self.results_dir / "runs" / self._rel() / f"seed{self.seed}.json"
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.results_dir / "checkpoints" / self._rel() / f"seed{self.seed}.pt"
+
+    @property
+    def partial(self) -> Path:
+        return self.results_dir / "checkpoints" / self._rel() / f"seed{self.seed}.partial.pt"
+
+    def video(self, episode_seed: int) -> Path:
+        return self.results_dir / "videos" / self.label / self.task / self.method / f"seed{self.seed}_ep{episode_seed}.mp4"
+
+    def matches(self, record: dict[str, Any]) -> bool:
+        """Whether ``record`` is this run's (what a record at this key's path must say about itself)."""
+        return (record.get("profile"), record.get("suite"), record.get("task"), record.get("method"),
+                record.get("seed")) == (self.label, self.suite, self.task, self.method, self.seed)
+
+
+def _is_hash(text: str) -> bool:
+    return len(text) == 8 and all(c in "0123456789abcdef" for c in text)
+
+
+def checkpoint_for(run: str | Path) -> Path:
+    """The final checkpoint of ``--run``: a checkpoint path as it is, or a record's run key's checkpoint."""
+    path = Path(run)
+    if path.suffix == ".pt":
+        return path
+    return RunKey.from_record_path(path).checkpoint
