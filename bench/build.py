@@ -56,7 +56,7 @@ class RunConfig:
         for f in dataclasses.fields(self.logging):
             if getattr(self.logging, f.name) != getattr(LoggingConfig(), f.name):
                 out[f"logging.{f.name}"] = getattr(self.logging, f.name)
-        for section, cfg, base in (("encoder", self.encoder, ENCODERS.get(self.method.encoder)),
+        for section, cfg, base in (("encoder", self.encoder, profile_encoder(self.method.encoder, self.profile)),
                                    ("condition", self.condition,
                                     CONDITIONS.get(self.method.condition) if self.method.condition else None)):
             if cfg is None:
@@ -65,6 +65,13 @@ class RunConfig:
                 if f.init and f.name != "name" and getattr(cfg, f.name) != getattr(base, f.name):
                     out[f"{section}.{f.name}"] = getattr(cfg, f.name)
         return out
+
+
+def profile_encoder(name: str, profile: Profile):
+    """The registered encoder config with the profile's ``encoder_defaults`` that it has applied."""
+    enc = ENCODERS.get(name)
+    names = {f.name for f in dataclasses.fields(enc) if f.init}
+    return override(enc, {k: v for k, v in profile.encoder_defaults.items() if k in names}, "profile.encoder_defaults.")
 
 
 def get_method(name: str) -> Method:
@@ -99,7 +106,7 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     if spec.suite not in prof.demos or spec.suite not in prof.eval_episodes:
         raise UserError(f"profile {prof.name!r} sets no demos/eval_episodes for suite {spec.suite!r}",
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
-    enc = override(ENCODERS.get(meth.encoder), meth.encoder_options, "encoder.")
+    enc = override(profile_encoder(meth.encoder, prof), meth.encoder_options, "encoder.")
     enc = override(enc, sections["encoder"], "encoder.")
     cond = None
     if meth.condition is not None:
@@ -186,4 +193,4 @@ def build_agent(cfg: RunConfig, encoder, condition, feature_shape: tuple[int, ..
         torch.manual_seed(cfg.seed)
         policy = BCPolicy(tuple(feature_shape), p.history, p.history_fusion, cfg.task.proprio_dim, action_dim,
                           p.policy_hidden, p.policy_layers, p.compression_channels)
-    return Agent(encoder, condition, policy)
+    return Agent(encoder, condition, policy, precision=p.precision)

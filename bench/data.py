@@ -63,7 +63,8 @@ def encoder_key(cfg, encoder, probe: torch.Tensor | None = None) -> dict:
 
     arch = stable_hash([(k, list(v.shape)) for k, v in encoder.state_dict().items()])
     key = {"encoder": cfg.encoder.cache_key(), "weights": encoder.weights_id(), "model_size": cfg.profile.model_size,
-           "architecture": arch, "finetune": cfg.method.finetune}
+           "architecture": arch, "finetune": cfg.method.finetune,
+           "precision": cfg.profile.precision}  # bf16 autocast changes every feature (bench/precision.py)
     if probe is not None:
         with torch.no_grad():
             key["prepared_shape"] = list(encoder.prepare(probe).shape[1:])

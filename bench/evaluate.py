@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from bench.data import frame_features
+from bench.precision import autocast, device_type
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,8 @@ def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], vide
         for t in steps:
             raw = _raw_inputs(uses_pixels, envs, observations, profile.image_size)
             t0 = time.perf_counter()
-            feats = frame_features(agent.encoder, agent.condition, raw)
+            with autocast(profile.precision, device_type(agent.encoder)):
+                feats = frame_features(agent.encoder, agent.condition, raw).float()
             if history is None:  # frames before the start repeat the first frame
                 history = feats[:, None].repeat(1, h, *([1] * (feats.dim() - 1)))
             else:

@@ -1,28 +1,34 @@
-"""Parameter counts of the full-size architectures, against the paper (Table F and Table 3).
+"""Parameter counts as the paper counts them (Table F and Table 3), from the model objects of a run.
 
-Nothing is downloaded: SD 1.5, VC-1 and the other encoders are built from their official configs (Python
-dicts in ``encoders/``) on the ``meta`` device, which allocates no memory.  ORCA's learnable count comes from
-building the registered ``orca`` condition itself (with random full-size DINOv2-base on the CPU, since it
-probes the visual encoder's channel count with one frame), so it follows whatever ``conditions/orca.py`` does.
+What the paper's totals count follows from its own numbers (it states only the totals):
+* **the modules that run** to turn a frame into the feature map: SCR 382.9M = SD 1.5's VAE encoder with
+  ``quant_conv`` + the U-Net without its up blocks and output head (the forward stops after ``mid``); the
+  VAE decoder and the up blocks never run.  VC-1 303.3M = the ViT-L/16 without a head.
+* ORCA 480.1M = SCR + its frozen visual encoder (DINOv2-base, 86.58M) + its learnable condition (10.6M);
+* **the CLIP text encoder is not counted** (123.1M, run by every SD method): 480.1 - 382.9 - 10.6 = 86.6
+  is DINOv2-base alone;
+* learnable parameters are the representation's (encoder + condition): SCR and VC-1 are listed with 0
+  although they train the same compression layer and policy as ORCA.
 
-What each paper number counts (derived from the architectures; the paper states only the totals):
-* SCR 382.9M = SD 1.5 U-Net without the up blocks and output head (time embedding, conv_in, down blocks,
-  mid block) + VAE encoder with ``quant_conv``.  SCR fine-tuning 346.7M = down blocks + mid block.
-* VC-1 303.3M = timm ViT-L/16 without a head.  VC-1 fine-tuning 302.3M = its 24 transformer blocks
-  (patch and position embeddings frozen; the final norm, 2K, does not change the rounding).
-* SCR LoRA 4.6M and VC-1 RoboAdapter 18.0M: the paper gives only the counts; the placements and sizes
-  that reproduce them are chosen and explained in ``encoders/finetune.py``, and counted here by applying
-  the same functions to the meta-device models.
-* ORCA 480.1M = SCR + DINOv2-base + ORCA's learnable parameters (10.6M).  The frozen CLIP text encoder
-  (123.1M) that ORCA runs is not in the paper's total (480.1 - 382.9 - 10.6 = 86.6 = DINOv2-base); it is
-  shown separately.
+So the count here is measured, not listed: one probe frame goes through the run's own ``frame_features``
+path with a forward pre-hook on every module of the encoder, the condition and a condition's frozen
+visual encoder; the parameters owned by the modules that started, or by a module one of whose parts
+started (minus the text encoder's), are the total, and trainable representation parameters are the learnable count.  A full-size model can be counted
+on the ``meta`` device (no memory, no arithmetic), which ``bench params`` and the tests do.
+
+The paper's numbers are read from ``results/paper/params.csv`` only.
 """
 from __future__ import annotations
 
+import contextlib
+import csv
+import functools
+import os
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
+from torch import nn
 
 M = 1e6
 
@@ -46,147 +52,197 @@ class ParamRow:
         return None if self.paper_m is None else round(self.ours_m, 1) == round(self.paper_m, 1)
 
 
-def _n(module) -> int:
-    return sum(p.numel() for p in module.parameters())
+# --- the paper's numbers -----------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def _paper_rows() -> tuple[dict, ...]:
+    from bench.tables import paper_dir
+
+    with open(paper_dir() / "params.csv", newline="") as f:
+        return tuple(csv.DictReader(f))
 
 
-def sd15_meta():
-    from diffusers import AutoencoderKL, UNet2DConditionModel
-
-    from encoders.sd15 import UNET_FULL_CONFIG, VAE_FULL_CONFIG
-
-    with torch.device("meta"):
-        return AutoencoderKL(**VAE_FULL_CONFIG), UNet2DConditionModel(**UNET_FULL_CONFIG)
-
-
-def text_encoder_meta():
-    from transformers import CLIPTextModel
-
-    from encoders.text import ClipTextEncoder, OpenClipBPE, tiny_text_config
-
-    with torch.device("meta"):
-        model = CLIPTextModel(tiny_text_config(hidden=768, layers=12, heads=12))  # CLIP ViT-L/14 text
-    model.requires_grad_(False)
-    return ClipTextEncoder(model, OpenClipBPE())
+def paper_value(table: str, method: str, quantity: str) -> float | None:
+    """The paper's number (M for parameters, ms for latency) from results/paper/params.csv, else None.
+    ``table``: "efficiency" (Table F) or "table3"; ``quantity``: total_params, learnable_params, latency."""
+    for r in _paper_rows():
+        if (r["table"], r["method"], r["quantity"]) == (table, method, quantity):
+            return float(r["value"])
+    return None
 
 
-def sd15_counts() -> dict[str, int]:
-    vae, unet = sd15_meta()
-    truncated = _n(unet) - _n(unet.up_blocks) - _n(unet.conv_norm_out) - _n(unet.conv_out)
-    return {
-        "unet": _n(unet), "unet_down": _n(unet.down_blocks), "unet_mid": _n(unet.mid_block),
-        "unet_up": _n(unet.up_blocks), "unet_truncated": truncated,
-        "vae_encoder": _n(vae.encoder) + _n(vae.quant_conv),
-    }
+def paper_latency_ms() -> dict[str, float]:
+    """Table F's latency per method (ms per frame; the paper does not name its GPU)."""
+    return {r["method"]: float(r["value"]) for r in _paper_rows()
+            if r["table"] == "efficiency" and r["quantity"] == "latency"}
 
 
-def vc1_counts() -> dict[str, int]:
-    from encoders.vc1 import build_vit
-
-    with torch.device("meta"):
-        vit = build_vit("full")
-    return {"total": _n(vit), "blocks": _n(vit.blocks), "embeddings": _n(vit.patch_embed) + vit.pos_embed.numel()}
+# --- counting the modules that run -------------------------------------------------------------------------
+def _n(module: nn.Module | None) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
 
 
-def finetune_counts() -> dict[str, int]:
-    """Learnable encoder parameters of Table 3's fine-tuning rows at full size, from the same functions
-    ``encoders.finetune.apply_finetune`` uses, applied to meta-device SD 1.5 U-Net and VC-1 ViT-L."""
-    from encoders import finetune as ft
-    from encoders.vc1 import build_vit
-
-    _, unet = sd15_meta()
-    unet.requires_grad_(False)
-    out = {"scr_full": ft.unfreeze_sd_blocks(unet)}
-    unet.requires_grad_(False)
-    out["scr_lora"] = ft.add_unet_lora(unet)
-    with torch.device("meta"):
-        vit = build_vit("full")
-    vit.requires_grad_(False)
-    out["vc1_full"] = ft.unfreeze_vit_blocks(vit)
-    vit.requires_grad_(False)
-    out["vc1_adapter"] = ft.add_vit_adapters(vit)
-    return out
+@contextlib.contextmanager
+def _eager():
+    """No TorchScript traces (encoders/tracing.py): a traced stage runs without calling its modules' hooks."""
+    before = os.environ.get("ORCA_NO_TRACE")
+    os.environ["ORCA_NO_TRACE"] = "1"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["ORCA_NO_TRACE"]
+        else:
+            os.environ["ORCA_NO_TRACE"] = before
 
 
-def encoder_count(name: str) -> int:
-    """Parameters of a registered encoder at full size (random weights on the meta device)."""
-    from bench.registry import ENCODERS
+def counted_parameters(encoder: nn.Module, condition: nn.Module | None, probe: torch.Tensor) -> dict[str, int]:
+    """Table F's counts for a built (encoder, condition): {"total", "learnable", "frozen_run", "not_run",
+    "text_encoder"} (see the module docstring).  ``probe``: one raw input (1, H, W, 3) uint8 frame, or
+    (1, D) state, on the models' device (``meta`` works)."""
+    from bench.data import frame_features
+
+    roots = [encoder, condition, getattr(condition, "visual_encoder", None)]
+    roots = [r for r in roots if r is not None]
+    text = getattr(encoder, "text", None)
+    excluded = {id(p) for p in text.parameters()} if isinstance(text, nn.Module) else set()
+    ran: dict[int, nn.Module] = {}
+
+    def mark(module, args):  # a pre-hook returning non-None would replace the module's inputs
+        ran[id(module)] = module
+
+    handles = [m.register_forward_pre_hook(mark) for root in roots for m in root.modules()]
+    try:
+        with _eager():
+            frame_features(encoder, condition, probe)
+    finally:
+        for h in handles:
+            h.remove()
+    # A module's own parameters count if it ran or a submodule of it ran: a caller may use a module's
+    # parts without its forward (timm's ``forward_features`` reads the ViT's own ``pos_embed``).
+    used = [m for r in roots for m in r.modules() if any(id(d) in ran for d in m.modules())]
+    params: dict[int, nn.Parameter] = {}
+    for m in used:
+        for p in m.parameters(recurse=False):
+            params[id(p)] = p
+    every = {id(p): p for r in roots for p in r.parameters()}
+    learnable = {i: p for i, p in every.items() if p.requires_grad and i not in excluded}
+    frozen_run = {i: p for i, p in params.items() if i not in excluded and i not in learnable}
+    counted = {**frozen_run, **learnable}
+    return {"total": sum(p.numel() for p in counted.values()),
+            "learnable": sum(p.numel() for p in learnable.values()),
+            "frozen_run": sum(p.numel() for p in frozen_run.values()),
+            "not_run": sum(p.numel() for i, p in every.items() if i not in counted and i not in excluded),
+            "text_encoder": sum(p.numel() for i, p in every.items() if i in excluded)}
+
+
+def probe_input(cfg, demos=None, device: str | torch.device = "cpu") -> torch.Tensor:
+    """One raw input of a run's encoder: a black frame at the profile's size, or a demo's first state."""
+    if type(cfg.encoder).uses_pixels:
+        s = cfg.profile.image_size
+        return torch.zeros(1, s, s, 3, dtype=torch.uint8, device=device)
+    return torch.from_numpy(demos.episodes[0].obs[:1]).float().to(device)
+
+
+def method_counts(method: str, task: str = "pen", profile: str = "paper") -> dict[str, int]:
+    """``counted_parameters`` of a registered method's full-size models, built on the ``meta`` device with
+    random weights (the same builders a run uses; no weights, memory or arithmetic)."""
+    from bench.build import _build_encoder, build_condition, resolve_run
     from encoders._common import random_full_weights
 
+    cfg = resolve_run(task, method, 0, profile, check_weights=False)
+    if not type(cfg.encoder).uses_pixels:
+        raise ValueError(f"method {method!r} reads the state; Table F counts pixel encoders")
+    frames = lambda: torch.zeros(1, 64, 64, 3, dtype=torch.uint8)  # noqa: E731 - never read: no TADP here
     with torch.device("meta"), random_full_weights():
-        enc = ENCODERS.get(name).build("full", seed=0)
-    total = _n(enc)
-    if getattr(enc, "text", None) is not None:  # count the image path only (SD's text encoder is shown apart)
-        total -= _n(enc.text)
-    return total
+        encoder = _build_encoder(cfg)  # not build_encoder: its per-process cache must never hold a meta model
+        condition = build_condition(cfg, encoder, frames, extra={})
+    return counted_parameters(encoder, condition, probe_input(cfg, device="meta"))
 
 
-def orca_counts(condition: str = "orca") -> dict[str, int] | None:
-    """{"learnable", "visual_encoder"} of the registered ORCA condition at full size, None if not registered."""
-    from bench.registry import CONDITIONS
+def sd_block_counts() -> dict[str, int]:
+    """SD 1.5's U-Net parts at full size (meta device): what Table 3's fine-tuning row trains."""
+    from diffusers import UNet2DConditionModel
 
-    if condition not in CONDITIONS:
-        return None
-    from conditions.base import ConditionInputs
-    from encoders._common import random_full_weights
+    from encoders.sd15 import UNET_FULL_CONFIG
 
-    text = text_encoder_meta()
-    inputs = ConditionInputs(task_name="bin-picking", prompt_name="bin picking", caption="", text=text, encoder=None,
-                             frames=lambda: torch.zeros(1, 224, 224, 3, dtype=torch.uint8), model_size="full", seed=0)
-    with random_full_weights():
-        cond = CONDITIONS.get(condition).build(inputs)
-    venc = getattr(cond, "visual_encoder", None)
-    return {"learnable": cond.learnable_parameters(), "visual_encoder": _n(venc) if venc is not None else 0}
+    with torch.device("meta"):
+        unet = UNet2DConditionModel(**UNET_FULL_CONFIG)
+    return {"unet": _n(unet), "unet_down": _n(unet.down_blocks), "unet_mid": _n(unet.mid_block),
+            "unet_up": _n(unet.up_blocks)}
+
+
+# --- bench params ------------------------------------------------------------------------------------------
+#: (row, method, paper table, paper quantity, which count, what).
+ROWS = (
+    ("VC-1 total", "vc1", "efficiency", "total_params", "total", "ViT-L/16 without a head"),
+    ("VC-1 learnable", "vc1", "efficiency", "learnable_params", "learnable", "frozen"),
+    ("VC-1 full fine-tuning", "vc1-finetune", "table3", "learnable_params", "learnable", "24 transformer blocks"),
+    ("VC-1 RoboAdapter learnable", "vc1-roboadapter", "table3", "learnable_params", "learnable",
+     "adapter 1024-366-1024 after each block (encoders/finetune.py)"),
+    ("SCR total", "scr", "efficiency", "total_params", "total", "VAE encoder + quant_conv + U-Net down + mid"),
+    ("SCR learnable", "scr", "efficiency", "learnable_params", "learnable", "frozen"),
+    ("SCR full fine-tuning", "scr-finetune", "table3", "learnable_params", "learnable", "U-Net down + mid blocks"),
+    ("SCR LoRA learnable", "scr-lora", "table3", "learnable_params", "learnable",
+     "rank 50 on attn1/attn2 q,k,v,out, down + mid (encoders/finetune.py)"),
+    ("ORCA total", "orca", "efficiency", "total_params", "total", "SCR + DINOv2-base + learnable condition"),
+    ("ORCA learnable", "orca", "efficiency", "learnable_params", "learnable", "task prompt + visual projection"),
+)
 
 
 def table(progress: Callable[[str], None] | None = None) -> tuple[list[ParamRow], list[str]]:
-    """The rows of ``bench params`` and notes (e.g. a missing ORCA condition)."""
+    """The rows of ``bench params`` and notes (e.g. a method that is not registered)."""
+    from bench.registry import METHODS
+
     say = progress or (lambda s: None)
     notes: list[str] = []
-    say("SD 1.5")
-    sd = sd15_counts()
-    scr = sd["unet_truncated"] + sd["vae_encoder"]
-    text = _n(text_encoder_meta())
-    say("VC-1")
-    vc = vc1_counts()
-    say("fine-tuning")
-    ft = finetune_counts()
-    rows = [
-        ParamRow("VC-1 total", vc["total"], 303.3, "Table F", "timm ViT-L/16, no head"),
-        ParamRow("VC-1 learnable (frozen)", 0, 0.0, "Table F"),
-        ParamRow("VC-1 full fine-tuning", ft["vc1_full"], 302.3, "Table 3", "24 transformer blocks"),
-        ParamRow("VC-1 RoboAdapter learnable", ft["vc1_adapter"], 18.0, "Table 3",
-                 "adapter 1024-366-1024 after each block"),
-        ParamRow("SCR total", scr, 382.9, "Table F", "U-Net w/o up blocks + VAE encoder + quant_conv"),
-        ParamRow("SCR learnable (frozen)", 0, 0.0, "Table F"),
-        ParamRow("SCR full fine-tuning", ft["scr_full"], 346.7, "Table 3", "U-Net down + mid blocks"),
-        ParamRow("SCR LoRA learnable", ft["scr_lora"], 4.6, "Table 3",
-                 "rank 50 on attn1/attn2 q,k,v,out, down + mid"),
-        ParamRow("SD 1.5 U-Net (full)", sd["unet"], None, "", "incl. up blocks " f"{sd['unet_up'] / M:.2f}M"),
-        ParamRow("SD 1.5 U-Net (down+mid, truncated)", sd["unet_truncated"], None, "", "what SCR/ORCA run"),
-        ParamRow("CLIP ViT-L/14 text encoder", text, None, "", "frozen; not in the paper's totals"),
-    ]
-    say("ORCA")
-    orca = orca_counts()
-    if orca is None:
-        notes.append("condition 'orca' is not registered (conditions/orca.py missing): ORCA rows left out")
-    else:
-        rows += [
-            ParamRow("ORCA total", scr + orca["visual_encoder"] + orca["learnable"], 480.1, "Table F",
-                     "SCR + DINOv2-base + learnable"),
-            ParamRow("ORCA learnable", orca["learnable"], 10.6, "Table F", "task prompt + visual projection"),
-            ParamRow("ORCA total incl. text encoder", scr + orca["visual_encoder"] + orca["learnable"] + text, None, "",
-                     "what actually runs per frame"),
-        ]
+    counts: dict[str, dict[str, int]] = {}
+    rows: list[ParamRow] = []
+    for label, method, paper_table, quantity, which, note in ROWS:
+        if method not in METHODS:
+            notes.append(f"method {method!r} is not registered: row {label!r} left out")
+            continue
+        if method not in counts:
+            say(method)
+            counts[method] = method_counts(method)
+        src = {"efficiency": "Table F", "table3": "Table 3"}[paper_table]
+        rows.append(ParamRow(label, counts[method][which], paper_value(paper_table, method, quantity), src, note))
+    sd = sd_block_counts()
+    rows.append(ParamRow("SD 1.5 U-Net (all blocks)", sd["unet"], None, "", f"up blocks {sd['unet_up'] / M:.2f}M "
+                                                                               "never run"))
+    for method in ("scr", "orca"):
+        if method in counts:
+            rows.append(ParamRow(f"{method.upper()} not counted: text encoder", counts[method]["text_encoder"], None,
+                                 "", "frozen CLIP ViT-L/14 text tower; runs, but not in Table F's totals"))
+            rows.append(ParamRow(f"{method.upper()} not counted: never run", counts[method]["not_run"], None, "",
+                                 "VAE decoder, U-Net up blocks and output head"))
     say("encoders")
-    from bench.registry import ENCODERS
+    for name, n in encoder_counts().items():
+        if isinstance(n, str):
+            notes.append(f"encoder {name}: not counted on the meta device ({n})")
+        else:
+            rows.append(ParamRow(f"encoder {name}", n, None, "", "modules that run (meta device)"))
+    return rows, notes
 
+
+def encoder_counts() -> dict[str, int | str]:
+    """Counted parameters of every registered pixel encoder without a condition (full size, meta device);
+    the error, for an encoder whose forward does not run on the meta device."""
+    from bench.registry import ENCODERS
+    from encoders._common import random_full_weights
+
+    out = {}
     for name in ENCODERS.names():
         cfg = ENCODERS.get(name)
-        if not type(cfg).uses_pixels:
+        if not type(cfg).uses_pixels or type(cfg).takes_context:
             continue
-        rows.append(ParamRow(f"encoder {name}", encoder_count(name), None, "", type(cfg).backbone))
-    return rows, notes
+        try:
+            with torch.device("meta"), random_full_weights():
+                enc = cfg.build("full", seed=0)
+            probe = torch.zeros(1, 256, 256, 3, dtype=torch.uint8, device="meta")
+            out[name] = counted_parameters(enc, None, probe)["total"]
+        except Exception as e:  # noqa: BLE001 - one encoder's meta limits do not hide the other rows
+            out[name] = f"{type(e).__name__}: {str(e)[:120]}"
+    return out
 
 
 def render(rows: list[ParamRow], notes: list[str]) -> str:
@@ -197,4 +253,6 @@ def render(rows: list[ParamRow], notes: list[str]) -> str:
         match = {True: "yes", False: "NO", None: ""}[r.matches]
         lines.append(f"{r.name:38s} {r.ours_m:10.2f} {paper}  {match:5s}  {r.source:8s} {r.note}")
     lines += [f"note: {n}" for n in notes]
+    lines.append("paper numbers: results/paper/params.csv; counts: modules that run on one probe frame "
+                 "(bench/params.py)")
     return "\n".join(lines)

@@ -25,7 +25,8 @@ from typing import Callable
 
 import torch
 
-PAPER_MS = {"vc1": 11.0, "scr": 26.0, "orca": 48.0}
+from bench.params import paper_latency_ms
+
 DEFAULT_ENCODERS = ("vc1", "clip", "dinov2-base", "siglip", "theia", "sd-vae", "cnn")
 
 
@@ -66,7 +67,7 @@ class PerfResult:
         return {"machine": self.machine, "settings": self.settings,
                 "rows": [r.__dict__ for r in self.rows],
                 "ratios": {s: self.ratios(s) for s in sorted({r.size for r in self.rows})},
-                "paper_ms": PAPER_MS}
+                "paper_ms": paper_latency_ms()}
 
 
 def machine_info(device: str) -> dict:
@@ -102,6 +103,19 @@ def time_call(fn: Callable[[], object], device: str, warmup: int, repeats: int) 
         sync()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), min(times)
+
+
+def frame_latency_ms(encoder, condition, probe: torch.Tensor, precision: str = "fp32", warmup: int = 1,
+                     repeats: int = 3) -> float:
+    """Median ms of one input's representation at batch 1 (``frame_features``: encoder, condition and
+    what a condition runs per frame), inference mode, in ``precision``: Table F's "Time" column."""
+    from bench.data import frame_features
+    from bench.precision import autocast, device_type
+
+    dev = device_type(encoder)
+    with torch.inference_mode(), autocast(precision, dev):
+        median, _ = time_call(lambda: frame_features(encoder, condition, probe), dev, warmup, repeats)
+    return 1000.0 * median
 
 
 def _build(name: str, size: str, device: str, dtype: torch.dtype):
@@ -197,12 +211,13 @@ def render(res: PerfResult) -> str:
              f"median of {res.settings['repeats']} after {res.settings['warmup']} warm-up; weights: {res.settings['weights']}",
              "",
              f"{'row':16s} {'tiny ms':>10s} {'full ms':>10s} {'full min':>10s} {'paper ms':>9s}  what"]
+    paper_ms = paper_latency_ms()
     names = list(dict.fromkeys(r.name for r in res.rows))
     for n in names:
         tiny, full = res.ms("tiny", n), res.ms("full", n)
         note = next((r.note for r in res.rows if r.name == n), "")
         fmt = lambda v: f"{v:10.1f}" if v is not None else f"{'-':>10s}"
-        paper = f"{PAPER_MS[n]:9.0f}" if n in PAPER_MS else f"{'-':>9s}"
+        paper = f"{paper_ms[n]:9.0f}" if n in paper_ms else f"{'-':>9s}"
         fmin = next((r.min_ms for r in res.rows if r.name == n and r.size == "full"), None)
         lines.append(f"{n:16s} {fmt(tiny)} {fmt(full)} {fmt(fmin)} {paper}  {note}")
     lines.append("")
@@ -210,6 +225,7 @@ def render(res: PerfResult) -> str:
         r = res.ratios(size)
         if r:
             lines.append(f"ratios ({size}): " + ", ".join(f"{k} {v:.2f}" for k, v in r.items()))
-    lines.append(f"paper (Table F, GPU not named): SCR / VC-1 {PAPER_MS['scr'] / PAPER_MS['vc1']:.2f}, "
-                 f"ORCA / SCR {PAPER_MS['orca'] / PAPER_MS['scr']:.2f}, ORCA / VC-1 {PAPER_MS['orca'] / PAPER_MS['vc1']:.2f}")
+    p = paper_ms
+    lines.append(f"paper (Table F, results/paper/params.csv; GPU not named): SCR / VC-1 {p['scr'] / p['vc1']:.2f}, "
+                 f"ORCA / SCR {p['orca'] / p['scr']:.2f}, ORCA / VC-1 {p['orca'] / p['vc1']:.2f}")
     return "\n".join(lines)

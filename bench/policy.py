@@ -74,11 +74,13 @@ def count_parameters(module: nn.Module | None, trainable: bool | None = None) ->
 class Agent(nn.Module):
     """Everything a run trains and evaluates.  The encoder is frozen unless the method fine-tunes it."""
 
-    def __init__(self, encoder, condition, policy: BCPolicy):
+    def __init__(self, encoder, condition, policy: BCPolicy, precision: str = "fp32"):
         super().__init__()
         self.encoder = encoder
         self.condition = condition
         self.policy = policy
+        #: ``profile.precision`` of the learnable-condition step (bench/precision.py).
+        self.precision = precision
 
     @property
     def trains_upstream(self) -> bool:
@@ -87,11 +89,15 @@ class Agent(nn.Module):
         return trains_upstream(self.encoder, self.condition)
 
     def features(self, enc_prepared: torch.Tensor, cond_prepared: torch.Tensor | None) -> torch.Tensor:
-        """Per-frame feature maps from the frozen per-frame inputs (the part that may carry gradients)."""
-        context = None
-        if self.condition is not None:
-            context = self.condition(cond_prepared, enc_prepared.shape[0])
-        return self.encoder.features(enc_prepared, context)
+        """Per-frame feature maps from the frozen per-frame inputs (the part that may carry gradients),
+        float32, computed in the agent's precision."""
+        from bench.precision import autocast, device_type
+
+        with autocast(self.precision, device_type(self.encoder)):
+            context = None
+            if self.condition is not None:
+                context = self.condition(cond_prepared, enc_prepared.shape[0])
+            return self.encoder.features(enc_prepared, context).float()
 
     def learnable_parameter_groups(self) -> dict[str, int]:
         groups = {

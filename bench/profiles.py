@@ -66,6 +66,14 @@ class Profile:
     #: Episodes stepped in lockstep (one encoder batch).  Results depend on this grouping (batched float
     #: math), never on ``eval_workers``: groups are fixed, workers only share them out.
     eval_batch: int = 5
+    #: Numeric precision of the frozen encoders' features and of the learnable-condition step (and TADP's
+    #: textual inversion): "fp32", or "bf16" autocast (bench/precision.py; measured in
+    #: benchmarks/precision.py).  The policy always trains in float32.  Part of every feature-cache key.
+    precision: Literal["fp32", "bf16"] = "fp32"
+    #: Encoder settings this profile gives every method whose encoder has them, before the method's own
+    #: options and ``--set encoder.*``.  The paper profile draws SCR's noise per image
+    #: (``{"noise": "per-frame"}``, encoders/sd15.py); tiny keeps SD's shared draw.
+    encoder_defaults: dict = field(default_factory=dict)
     #: Where the training demonstrations come from: "generated" (this bench's experts, data/demos/) or
     #: "imported" (CortexBench episodes from `bench demos import`, frames kept; bench/demo_source.py).
     demo_source: Literal["generated", "imported"] = "generated"
@@ -106,6 +114,8 @@ PROFILES: dict[str, Profile] = {
         compression_channels=48,
         seeds=(0, 1, 2),
         textual_inversion_steps=500,
+        # SCR samples fresh noise for every image (sqrt(1 - abar_0) = 0.029 at t = 0).
+        encoder_defaults={"noise": "per-frame"},
     ),
     "tiny": Profile(
         name="tiny",

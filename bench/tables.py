@@ -63,8 +63,13 @@ def learnable_params(record: dict[str, Any]) -> float | None:
 
 
 def total_params(record: dict[str, Any]) -> float | None:
-    """Frozen parameters plus the representation's learnable ones (the policy MLP is not counted)."""
+    """Table F's count, ``train.counted_params.total``: the modules that run on a frame (text encoder
+    excluded, bench/params.py).  Older records without it: frozen parameters plus the representation's
+    learnable ones (the whole pipeline, up blocks and VAE decoder included)."""
     train = record.get("train") or {}
+    counted = train.get("counted_params")
+    if isinstance(counted, dict) and "total" in counted:
+        return float(counted["total"])
     learn = learnable_params(record)
     if "frozen_params" not in train or learn is None:
         return None
@@ -72,8 +77,10 @@ def total_params(record: dict[str, Any]) -> float | None:
 
 
 def latency_ms(record: dict[str, Any]) -> float | None:
-    """Representation latency per frame, if the run measured it (``timings.ms_per_frame``)."""
-    value = (record.get("timings") or {}).get("ms_per_frame")
+    """Representation latency per frame at batch 1 (``timings.ms_per_frame_batch1``), else the evaluation's
+    batched model time per frame (``timings.ms_per_frame``, older records)."""
+    timings = record.get("timings") or {}
+    value = timings.get("ms_per_frame_batch1", timings.get("ms_per_frame"))
     return float(value) if isinstance(value, (int, float)) else None
 
 

@@ -17,7 +17,7 @@ def batch_features(agent, data: DemoTensors, idx: torch.Tensor) -> torch.Tensor:
     """(B, H, *feature_shape) for samples ``idx``; runs the learnable part once per distinct frame."""
     hist = data.history_index[idx]  # (B, H)
     if data.cached_features:
-        return data.enc_inputs[hist]
+        return data.enc_inputs[hist].float()  # cached in the profile's precision; the policy runs float32
     frames, inverse = torch.unique(hist, return_inverse=True)
     cond = data.cond_inputs[frames] if data.cond_inputs is not None else None
     feats = agent.features(data.enc_inputs[frames], cond)

@@ -160,12 +160,12 @@ class OrcaCondition(Condition):
 
     @torch.no_grad()
     def prepare(self, frames: torch.Tensor, chunk: int = 32) -> torch.Tensor | None:
-        """uint8 (B, H, W, 3) -> frozen dense visual features (B, C, h, w), float32 on the CPU."""
+        """uint8 (B, H, W, 3) -> frozen dense visual features (B, C, h, w), float32 on the frames' device."""
         venc = self.visual_encoder
         if venc is None:
             return None
         device = next(venc.parameters()).device
-        out = [venc.features(venc.prepare(frames[i : i + chunk].to(device))).float().cpu()
+        out = [venc.features(venc.prepare(frames[i : i + chunk].to(device))).float().to(frames.device)
                for i in range(0, len(frames), chunk)]
         return torch.cat(out)
 

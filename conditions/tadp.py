@@ -1,4 +1,6 @@
-"""TADP (Kondapaneni et al., 2024): the caption plus a textual-inversion token, "<caption> in a [S*] style".
+"""TADP (Kondapaneni et al., 2024): the caption plus a textual-inversion token, "<caption> in a [S*] style.",
+the caption's final period moved after the style phrase as in the paper's example ("... and place it into
+the empty blue bin in a [S*] style.").
 
 Before behaviour cloning, one new token embedding S* is learned by textual inversion (Gal et al., 2022) on
 the task's demo frames: the SD denoising loss ||eps - eps_theta(z_t, t; C(S*))||^2 with random timesteps
@@ -34,16 +36,28 @@ from conditions.text import TextCondition
 PLACEHOLDER = "[S*]"
 
 
+def split_caption(caption: str) -> tuple[str, str]:
+    """(body, final punctuation): the style phrase goes before the caption's closing period."""
+    body = caption.rstrip()
+    end = ""
+    while body and body[-1] in ".!?":
+        end, body = body[-1] + end, body[:-1]
+    return body.rstrip(), end
+
+
 def tadp_prompt(caption: str) -> str:
-    return f"{caption} in a {PLACEHOLDER} style"
+    """The paper's form (appendix, Bin-picking): "... into the empty blue bin in a [S*] style."."""
+    body, end = split_caption(caption)
+    return f"{body} in a {PLACEHOLDER} style{end}"
 
 
 class PromptWithToken:
-    """The fixed rows of "<caption> in a [S*] style" and the position where S* goes."""
+    """The fixed rows of "<caption> in a [S*] style." and the position where S* goes."""
 
     def __init__(self, text, caption: str):
-        before = text.word_ids(f"{caption} in a")
-        after = text.word_ids("style")
+        body, end = split_caption(caption)
+        before = text.word_ids(f"{body} in a")
+        after = text.word_ids(f"style{end}")
         room = text.max_length - 2 - 1 - len(after)
         before = before[:room]  # a very long caption loses its last words, never the token
         ids = [text.token_ids("")[0].item(), *before, -1, *after]

@@ -20,12 +20,14 @@ Noise: z_t = sqrt(abar_t) z + sqrt(1 - abar_t) eps with SD 1.5's DDPM schedule (
 0.00085..0.012, 1000 steps).  SCR samples eps per image even at t = 0 (sqrt(1 - abar_0) = 0.029), which
 makes its features random.  Here eps is deterministic (``noise``):
 
-* "shared" (default): one eps (4, h, w) drawn from a CPU generator seeded with ``noise_seed``, the same for
-  every frame.  Features are then a pure, continuous function of the latents: the same frame gives the same
-  features in any batch, on any device, so they can be cached and compared bit for bit.  It departs from
-  SCR only in that frames share one noise draw instead of independent ones.
-* "per-frame": eps seeded by (``noise_seed``, the latent's bytes): independent per frame as in SCR, but a
-  latent that differs in its last bit (e.g. the VAE run at another batch size) gets unrelated noise.
+* "shared" (the config's default; the tiny profile's): one eps (4, h, w) drawn from a CPU generator seeded
+  with ``noise_seed``, the same for every frame.  Features are then a pure, continuous function of the
+  latents: the same frame gives the same features in any batch, on any device, so they can be cached and
+  compared bit for bit.  It departs from SCR only in that frames share one noise draw instead of
+  independent ones.
+* "per-frame" (the paper profile's, through ``profile.encoder_defaults``): eps seeded by (``noise_seed``,
+  the latent's bytes): independent per frame as in SCR, but a latent that differs in its last bit (e.g. the
+  VAE run at another batch size or precision) gets unrelated noise.
 * "none": eps = 0.
 
 VAE latents are the *mean* of the posterior (deterministic; SCR's ``latent_dist.sample()`` adds the
@@ -179,7 +181,7 @@ class SD15Encoder(Encoder):
     # -- noise -----------------------------------------------------------------------------------------
     def noise(self, latents: torch.Tensor) -> torch.Tensor:
         """eps for ``latents`` (see the module docstring: shared, per-frame or none)."""
-        if self.config.noise == "none":
+        if self.config.noise == "none" or latents.device.type == "meta":  # meta: shapes only (bench params)
             return torch.zeros_like(latents)
         if self.config.noise == "shared":
             g = torch.Generator().manual_seed(int(self.config.noise_seed))

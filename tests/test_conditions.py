@@ -176,12 +176,15 @@ def test_gradients_reach_exactly_the_learnable_parameters(name, enc, frames, tmp
 def test_tadp_prompt_places_the_token_in_the_caption(enc, frames, tmp_path):
     tadp = build("tadp", enc, frames, tmp_path, steps=0)
     spec = TASKS.get(TASK)
-    assert tadp.prompt == spec.caption + " in a [S*] style"
+    assert spec.caption.endswith("blue bin.")
+    # The paper's example (appendix): "... into the empty blue bin in a [S*] style."
+    assert tadp.prompt == spec.caption[:-1] + " in a [S*] style."
+    assert tadp.prompt.endswith("into the empty blue bin in a [S*] style.")
     labels = tadp.token_labels()
     pos = labels.index("[S*]")
-    assert labels[pos - 2 : pos + 3] == ["in", "a", "[S*]", "style", "<eos>"]
+    assert labels[pos - 3 : pos + 4] == ["bin", "in", "a", "[S*]", "style", ".", "<eos>"]
     rows = tadp._prompt.embeddings(enc.text, tadp.token)[0]
-    ids = enc.text.token_ids(spec.caption + " in a style")
+    ids = enc.text.token_ids(spec.caption[:-1] + " in a style.")
     plain = enc.text.token_embeddings(ids)
     assert torch.equal(rows[:pos], plain[:pos]) and torch.equal(rows[pos + 1 :], plain[pos:76])
     assert torch.equal(rows[pos], tadp.token)

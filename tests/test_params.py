@@ -1,40 +1,95 @@
-"""Parameter counts of the full-size architectures against the paper's Table F and Table 3 (to 0.1M).
+"""Parameter counts as the paper counts them (Table F, Table 3), from the methods' own model objects.
 
-Built from the official configs on the meta device (no weights, no memory); ORCA's learnable count comes
-from the registered condition itself.
+Full-size models with random weights are built on the meta device (no memory, no arithmetic) by the same
+builders a run uses; one probe frame through ``frame_features`` finds the modules that run.  The paper's
+numbers are read from results/paper/params.csv.
 """
 import pytest
+import torch
 
 from bench import params
+from bench.registry import METHODS
 
 
-def test_scr_and_its_fine_tuned_blocks():
-    sd = params.sd15_counts()
-    assert round((sd["unet_truncated"] + sd["vae_encoder"]) / 1e6, 1) == 382.9
-    assert round((sd["unet_down"] + sd["unet_mid"]) / 1e6, 1) == 346.7
-    assert round(sd["unet"] / 1e6, 2) == 859.52  # the full U-Net, up blocks included
+def paper(table, method, quantity):
+    value = params.paper_value(table, method, quantity)
+    assert value is not None, (table, method, quantity)
+    return value
 
 
-def test_vc1_and_its_fine_tuned_blocks():
-    vc = params.vc1_counts()
-    assert round(vc["total"] / 1e6, 1) == 303.3
-    assert round(vc["blocks"] / 1e6, 1) == 302.3
+@pytest.mark.parametrize("method", ["scr", "orca", "vc1"])
+def test_table_f_totals_and_learnable_counts_match_the_paper(method):
+    counts = params.method_counts(method)
+    assert round(counts["total"] / 1e6, 1) == paper("efficiency", method, "total_params")
+    assert round(counts["learnable"] / 1e6, 1) == paper("efficiency", method, "learnable_params")
 
 
-def test_orca_total_and_learnable():
-    orca = params.orca_counts()
-    if orca is None:
-        pytest.skip("condition 'orca' is not registered yet")
-    sd = params.sd15_counts()
-    scr = sd["unet_truncated"] + sd["vae_encoder"]
-    assert round(orca["learnable"] / 1e6, 1) == 10.6
-    assert round(orca["visual_encoder"] / 1e6, 2) == 86.58  # DINOv2-base
-    assert round((scr + orca["visual_encoder"] + orca["learnable"]) / 1e6, 1) == 480.1
+def test_what_the_count_leaves_out_of_sd():
+    scr = params.method_counts("scr")
+    orca = params.method_counts("orca")
+    sd = params.sd_block_counts()
+    # Never run: VAE decoder (49.49M) + U-Net up blocks + output head; the text encoder runs but is not counted.
+    assert scr["not_run"] > sd["unet_up"] > 500e6
+    assert round(scr["text_encoder"] / 1e6, 2) == 123.06 and orca["text_encoder"] == scr["text_encoder"]
+    # ORCA = SCR + DINOv2-base + its learnable condition.
+    assert round((orca["total"] - scr["total"] - orca["learnable"]) / 1e6, 2) == 86.58
+    assert round((sd["unet_down"] + sd["unet_mid"]) / 1e6, 1) == paper("table3", "scr-finetune", "learnable_params")
+
+
+@pytest.mark.parametrize("method", ["scr-finetune", "scr-lora", "vc1-finetune", "vc1-roboadapter"])
+def test_table3_learnable_counts(method):
+    if method not in METHODS:
+        pytest.skip(f"method {method!r} is not registered")
+    assert round(params.method_counts(method)["learnable"] / 1e6, 1) == paper("table3", method, "learnable_params")
+
+
+def test_a_module_that_does_not_run_is_not_counted():
+    class Enc(torch.nn.Module):
+        text = None
+
+        def __init__(self):
+            super().__init__()
+            self.used, self.unused = torch.nn.Linear(3, 4), torch.nn.Linear(3, 100)
+            self.scale = torch.nn.Parameter(torch.ones(1))  # owned by the top module, read without its forward
+
+        def prepare(self, x):
+            return x
+
+        def features(self, x, context=None):
+            return self.used(x) * self.scale
+
+    counts = params.counted_parameters(Enc().requires_grad_(False), None, torch.zeros(1, 3))
+    assert counts == {"total": 3 * 4 + 4 + 1, "learnable": 0, "frozen_run": 3 * 4 + 4 + 1, "not_run": 3 * 100 + 100,
+                      "text_encoder": 0}
+
+
+def test_paper_numbers_come_from_results_paper():
+    assert params.paper_latency_ms() == {"vc1": 11.0, "scr": 26.0, "orca": 48.0}
+    assert params.paper_value("efficiency", "orca", "total_params") == 480.1
+    assert params.paper_value("efficiency", "nope", "total_params") is None
 
 
 @pytest.mark.slow
-def test_table_rows_all_match_the_paper():
+def test_bench_params_rows_all_match_the_paper():
     rows, _ = params.table()
     checked = [r for r in rows if r.paper_m is not None]
-    assert len(checked) >= 6
+    assert len(checked) >= 8
     assert all(r.matches for r in checked), [(r.name, r.ours_m, r.paper_m) for r in checked if not r.matches]
+
+
+def test_the_count_does_not_depend_on_traces_or_earlier_calls():
+    """Traced stages (tiny SD, inference) skip module hooks: counting runs eagerly, so a run's count is the
+    same before and after its features were computed."""
+    from bench.build import build_condition, build_encoder, resolve_run
+    from bench.data import frame_features
+
+    cfg = resolve_run("pen", "scr", 0, "tiny")
+    enc = build_encoder(cfg)
+    cond = build_condition(cfg, enc, lambda: torch.zeros(1, 64, 64, 3, dtype=torch.uint8))
+    probe = params.probe_input(cfg)
+    before = params.counted_parameters(enc, cond, probe)
+    with torch.no_grad():
+        for _ in range(2):
+            frame_features(enc, cond, torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
+    assert params.counted_parameters(enc, cond, probe) == before
+    assert before["total"] > 0 and before["not_run"] > 0  # the VAE decoder and up blocks
