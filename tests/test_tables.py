@@ -103,13 +103,105 @@ def test_cell_values_bold_missing_and_suite_means(results):
     assert "profile tiny, 1-3 seeds per cell" in md
 
 
-def test_bold_needs_two_values_and_marks_ties(tmp_path):
+def test_bold_needs_a_unique_best_at_the_shown_precision(tmp_path):
     put(tmp_path, "pen", "scr", 0, [100] * 5)
     put(tmp_path, "pen", "orca", 0, [100] * 5)
+    put(tmp_path, "pen", "coop", 0, [20] * 5)
     put(tmp_path, "relocate", "scr", 0, [40] * 5)
+    put(tmp_path, "relocate", "orca", 0, [40.04] * 5)  # 40.0 as printed: a tie
+    put(tmp_path, "relocate", "coop", 0, [10] * 5)
     t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
-    assert t.cell("scr", "pen")["bold"] and t.cell("orca", "pen")["bold"]  # tie at the shown precision
-    assert not t.cell("scr", "relocate")["bold"]  # one value is no comparison
+    assert not t.cells["bold"].any()  # two ties: nothing is bold
+    put(tmp_path, "relocate", "tadp", 0, [40.06] * 5)  # 40.1 as printed: unique
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
+    assert t.cells.loc[t.cells["bold"], ["method", "column"]].values.tolist() == [["tadp", "relocate"]]
+    assert "only when it is unique at the shown precision (ties: no bold)" in tables.caption(t)
+
+
+CLIP_RAN = {"method_spec": {"encoder": "clip", "backbone": "ViT-L/14"},
+            "config": {"encoder": {"name": "clip", "arch": "ViT-L-14"}, "profile": {"model_size": "tiny"}}}
+
+
+def test_backbone_column_footnotes_what_ran(tmp_path):
+    put(tmp_path, "pen", "clip", 0, [40] * 5, **CLIP_RAN)
+    put(tmp_path, "pen", "vc1", 0, [40] * 5, method_spec={"encoder": "vc1", "backbone": "ViT-L/16"})
+    put(tmp_path, "pen", "scr", 0, [40] * 5, method_spec={"encoder": "sd15", "backbone": "SD 1.5"})
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
+    md = tables.to_markdown(t)
+    row = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in md.splitlines() if line.startswith("| ")}
+    assert row["CLIP"] == "ViT-L/16\u00b9"  # the paper's label, marked
+    assert row["VC-1"] == "ViT-L/16" and row["SCR"] == "SD 1.5"  # what ran is what the paper prints
+    assert row["TADP"] == "SD 1.5"  # no records: the paper's label, nothing to check it against
+    assert ("- \u00b9 CLIP: the paper prints ViT-L/16; the runs used ViT-L/14 (encoder clip, arch ViT-L-14). "
+            "The paper's label is kept for comparability. (At model size tiny: a small config") in md
+    assert "ViT-L/16$^{1}$" in tables.to_latex(t)
+
+
+def _sized(size: str, weights: str = "") -> dict:
+    return {"config": {"profile": {"model_size": size}, "encoder": {"name": "sd15", "weights": weights}}}
+
+
+def test_paper_comparability_comes_from_the_records_not_the_profile_name(tmp_path):
+    put(tmp_path, "pen", "scr", 0, [40] * 5, profile="paper", **_sized("tiny"))
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "paper", n_boot=10)
+    assert not t.paper_comparable and "not the paper's numbers" in tables.caption(t)
+    put(tmp_path, "pen", "scr", 0, [40] * 5, profile="mine", **_sized("full"))
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
+    assert t.paper_comparable and "comparable in kind with the paper's" in tables.caption(t)
+    put(tmp_path, "pen", "scr", 1, [40] * 5, profile="mine", **_sized("full", "random"))
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
+    assert not t.paper_comparable and "1 run(s) with random weights" in tables.caption(t)
+    assert "1 run(s) with random weights" in tables.compare_markdown(t)
+    # Records without a config: the profile's model_size field decides.
+    put(tmp_path, "pen", "scr", 0, [40] * 5)
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
+    assert t.model_sizes == ("tiny",) and "model size tiny: smaller models than the paper's" in tables.to_markdown(t)
+
+
+def test_paired_difference_against_scr(results):
+    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=500)
+    p = t.paired.set_index(["method", "column"])
+    orca = p.loc[("orca", "pen")]
+    assert orca["diff"] == pytest.approx(86.6667 - 84.0, abs=1e-3) and orca["pairs"] == 3
+    assert orca["paired_episodes"] and orca["ci_low"] <= orca["diff"] <= orca["ci_high"]
+    assert p.loc[("coop", "pen"), "pairs"] == 1  # only seed 0 pairs
+    assert p.loc[("coop", "pen"), "diff"] == pytest.approx(60.0 - 80.0)
+    assert p.loc[("orca", "relocate"), "pairs"] == 0  # failed only: nothing to pair
+    md = tables.paired_markdown(t)
+    row = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
+    assert "SCR" not in row and "\u2013" in row["CLIP"]
+    assert "| CoOp | \u221220.0 [\u221220.0, \u221220.0]\u2193 |" in row["CoOp"]  # constant: the CI is a point
+    assert "each method minus SCR" in md and "not the paper's numbers" in md
+
+
+def test_paired_bootstrap_pairs_episodes_by_start_seed():
+    ref = make_record("pen", "scr", 0, [(10, [0, 100, 0, 100, 0, 100])])
+    better = make_record("pen", "orca", 0, [(10, [10, 100, 10, 100, 10, 100])])
+    d = stats.paired_difference([better], [ref], n_boot=300)
+    # Per-episode differences are 10 or 0: every paired replicate lies in [0, 10].
+    assert d["diff"] == pytest.approx(5.0) and d["paired_episodes"] and 0.0 <= d["ci_low"] < 5.0 < d["ci_high"] <= 10.0
+    # The same numbers from other start states: episodes cannot pair, the interval widens past 0.
+    for i, ep in enumerate(better["evaluations"][0]["episodes"]):
+        ep["seed"] = 200_000 + i
+    d = stats.paired_difference([better], [ref], n_boot=300)
+    assert not d["paired_episodes"] and d["ci_low"] < -20 and d["ci_high"] > 30
+    assert stats.paired_difference([better], [], n_boot=10)["pairs"] == 0
+
+
+def test_paper_in_ci_only_for_narrow_cis(tmp_path):
+    for seed in range(3):
+        put(tmp_path, "pen", "scr", seed, [84] * 5)  # narrow: [84, 84]
+        put(tmp_path, "relocate", "scr", seed, [0, 100, 0, 100, 0])  # wide
+    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=300)
+    df = tables.compare_frame(t).set_index(["method", "column"])
+    assert df.loc[("scr", "pen"), "paper_in_ci"] == True  # noqa: E712  (paper: 84.0)
+    wide = df.loc[("scr", "relocate")]
+    assert wide["ci_too_wide"] and wide["paper_in_ci"] is None and wide["ci_width"] > tables.MAX_CI_WIDTH
+    md = tables.compare_markdown(t)
+    assert "| SCR | Adroit Relocate |" in md and md.split("| SCR | Adroit Relocate |")[1].splitlines()[0].endswith(
+        "| CI too wide |")
+    assert f"at most {tables.MAX_CI_WIDTH:g} points wide" in md
+    assert "CI too wide" in tables.compare_latex(t)
 
 
 def test_runs_with_overrides_are_noted(tmp_path):
@@ -185,11 +277,13 @@ def _compile(tex_body: str, tmp_path: Path) -> subprocess.CompletedProcess:
 @pytest.mark.skipif(shutil.which("pdflatex") is None,
                     reason="pdflatex not installed (apt-get install texlive-latex-base texlive-latex-recommended)")
 def test_latex_compiles_for_every_grid(results, tmp_path):
+    put(results, "pen", "clip", 0, [40] * 5, **CLIP_RAN)  # a Backbone footnote mark in the LaTeX too
     body = []
     for grid in GRIDS:
         t = tables.build_table(grid, results, "tiny", n_boot=50)
         body += [tables.to_latex(t), tables.compare_latex(t) if (PAPER / f"{grid.name}.csv").exists()
-                 or grid.kind == "efficiency" else "", "\\clearpage"]
+                 or grid.kind == "efficiency" else "", tables.paired_latex(t) if tables.has_paired(t) else "",
+                 "\\clearpage"]
     out = _compile("\n".join(body), tmp_path / "")
     assert out.returncode == 0, out.stdout[-3000:]
     assert (tmp_path / "t.pdf").stat().st_size > 1000
@@ -226,10 +320,14 @@ def test_compare_parameter_counts(tmp_path):
 
 
 def test_unregistered_rows_are_named_never_filled(tmp_path):
-    t = tables.build_table(GRIDS.get("libero"), tmp_path, "tiny", n_boot=10)
+    grid = Grid("ghost", "Table Z", "tab:z", "Ghosts.", rows=(Row("scr", "SCR"), Row("no-such-method", "Ghost")),
+                groups=(Group("adroit", "Adroit", ("pen", "no-such-task"), ("Pen", "Nowhere")),))
+    put(tmp_path, "pen", "scr", 0, [80] * 5)
+    t = tables.build_table(grid, tmp_path, "tiny", n_boot=10)
     md = tables.to_markdown(t)
-    assert "libero-kitchen-3" in md and "columns stay missing" in md
-    assert t.cells["mean"].isna().all()
+    assert "columns stay missing): no-such-task." in md and "rows stay missing): no-such-method." in md
+    assert t.cell("scr", "pen")["mean"] == 80 and math.isnan(t.cell("scr", "no-such-task")["mean"])
+    assert t.cells[t.cells["method"] == "no-such-method"]["mean"].isna().all()
     missing = [m for m in GRIDS.get("table3").methods if m not in METHODS]
     md3 = tables.to_markdown(tables.build_table(GRIDS.get("table3"), tmp_path, "tiny", n_boot=10))
     for m in missing:
@@ -267,7 +365,8 @@ def test_cli_writes_every_format(results, capsys):
     assert rc == 0
     out_dir = results / "tables" / "tiny"
     for name in ("table2.md", "table2.tex", "table2.csv", "table2.png", "table2-vs-paper.md",
-                 "table2-vs-paper.tex", "table2-vs-paper.csv"):
+                 "table2-vs-paper.tex", "table2-vs-paper.csv", "table2-vs-scr.md", "table2-vs-scr.tex",
+                 "table2-vs-scr.csv", "table2_bars.png"):
         assert (out_dir / name).stat().st_size > 0, name
     assert not list(out_dir.glob(".*.tmp"))  # atomic writes leave no temporaries
     assert "84.0 ± 4.0" in capsys.readouterr().out

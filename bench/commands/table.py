@@ -1,5 +1,5 @@
-"""bench table NAME...: render a table from records (Markdown, LaTeX, CSV, learning curves), optionally
-beside the paper's reported numbers."""
+"""bench table NAME...: render a table from records (Markdown, LaTeX, CSV, learning curves, bar charts),
+each method beside SCR (paired), optionally beside the paper's reported numbers."""
 from __future__ import annotations
 
 from bench.errors import UserError
@@ -13,7 +13,7 @@ def add_parser(sub):
     p.add_argument("tables", nargs="*", metavar="NAME", help="grid name(s) (table1 ... table5, appendix grids) or all")
     p.add_argument("--profile", default="tiny", help="tiny (default) or paper")
     p.add_argument("--format", default="markdown",
-                   help="markdown (default), latex, csv, or all (all three plus the learning-curve PNG)")
+                   help="markdown (default), latex, csv, or all (all three plus the learning-curve and bar PNGs)")
     p.add_argument("--compare", default=None, metavar="paper",
                    help="also render measured vs the paper's numbers (results/paper) with the difference")
     p.add_argument("--results-dir", default="results")
@@ -26,7 +26,7 @@ def run(args) -> int:
     from bench.errors import unknown_name
     from bench.grids import GRIDS, resolve
     from bench.profiles import get_profile
-    from bench.tables import FORMATS, RENDERERS, build_table, compare_markdown, write_outputs
+    from bench.tables import FORMATS, RENDERERS, build_table, compare_markdown, has_paired, paired_markdown, write_outputs
 
     if args.list:
         for g in GRIDS:
@@ -40,13 +40,17 @@ def run(args) -> int:
         raise unknown_name("format", fmt, FORMATS + ("all",))
     if args.compare not in (None, "paper"):
         raise unknown_name("comparison", args.compare, ("paper",))
-    profile = get_profile(args.profile).name
+    from bench.records import check_profile_label
+
+    profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     formats = FORMATS if fmt == "all" else (fmt,)
     for grid in resolve(args.tables):
         table = build_table(grid, args.results_dir, profile)
         paths = write_outputs(table, formats, args.results_dir, compare=args.compare, figure=fmt == "all")
         if not args.quiet:
             print(RENDERERS["markdown" if fmt == "all" else fmt](table))
+            if has_paired(table):
+                print(paired_markdown(table))
             if args.compare:
                 print(compare_markdown(table))
         print("wrote " + ", ".join(str(p) for p in paths))
