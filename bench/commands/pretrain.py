@@ -1,0 +1,90 @@
+"""bench pretrain NAME [NAME ...] | all | corpus: train the small backbones the ``small`` profile loads.
+
+Each recipe trains one backbone family with its own objective on the pretraining corpus (frames of the twelve
+tasks, pretraining/corpus.py), seeded, resuming after a kill, and writes ``weights/<name>/`` in the layout the
+real loader reads, with a model card, checksums and its loss curve.  ``corpus`` only builds the corpus.
+Recipes run in dependency order (sd15-small reads clip-small's text tower).  Finished weights whose card
+names the same recipe settings are kept unless ``--force``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+
+def add_parser(sub):
+    p = sub.add_parser("pretrain", help="pretrain the small backbones (weights/<name>/) or build the corpus",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("names", nargs="*", help="recipes (see --list), 'all', or 'corpus'")
+    p.add_argument("--list", action="store_true", help="list the recipes and whether their weights exist")
+    p.add_argument("--steps", type=int, default=None, help="override the recipe's steps (a new, smaller model)")
+    p.add_argument("--out", default=None, help="weights root (default: weights/ of the repository)")
+    p.add_argument("--force", action="store_true", help="retrain even if the weights exist")
+    return p
+
+
+def order(names: list[str]) -> list[str]:
+    from bench.registry import RECIPES
+
+    done: list[str] = []
+
+    def visit(n: str):
+        cfg = RECIPES.get(n)
+        for dep in type(cfg).requires:
+            visit(dep)
+        if n not in done:
+            done.append(n)
+
+    for n in names:
+        visit(n)
+    return [n for n in done if n in names] if names else done
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from bench.errors import UserError
+    from bench.registry import RECIPES
+    from pretraining.weights import CARD, WEIGHTS_ROOT, write_card
+
+    root = Path(args.out) if args.out else WEIGHTS_ROOT
+    if args.list or not args.names:
+        for name in RECIPES.names():
+            card = root / name / CARD
+            print(f"{name:14s} {'trained' if card.exists() else 'missing'}  {type(RECIPES.get(name)).description}")
+        return 0
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps {args.steps}", "give a positive number of steps")
+    if args.names == ["corpus"]:
+        from pretraining.corpus import TASK_NAMES, load_task_corpus
+
+        for t in TASK_NAMES:
+            c = load_task_corpus(t)
+            print(f"corpus {t}: {len(c.frames)} frames ({len(c.split('train'))} train, {len(c.split('val'))} val, "
+                  f"{len(c.split('test'))} test)", flush=True)
+        return 0
+    names = RECIPES.names() if args.names == ["all"] else args.names
+    for n in names:
+        RECIPES.get(n)  # unknown names fail before any work
+    for name in order(names):
+        cfg = RECIPES.get(name)
+        if args.steps is not None:
+            cfg = dataclasses.replace(cfg, steps=args.steps)
+        out = root / name
+        card_path = out / CARD
+        if card_path.exists() and not args.force and json.loads(card_path.read_text()).get("recipe") == cfg.to_dict():
+            print(f"pretrain {name}: weights exist ({out}); --force retrains")
+            continue
+        t0 = time.time()
+        summary = cfg.run(out)
+        log = summary.pop("log", [])
+        from pretraining.trainer import plot_losses, write_log
+
+        keys = tuple(k for k in (log[-1] if log else {}) if k not in ("step", "seconds", "scale"))
+        plot_losses(log, out / "loss.png", f"{name}: training loss", keys)
+        write_log(log, out / "loss.json")
+        write_card(out, name, cfg.to_dict(), log, summary, {"module": "pretraining/corpus.py", "size": cfg.size},
+                   type(cfg).description)
+        print(f"pretrain {name}: done in {time.time() - t0:.0f} s -> {out}", flush=True)
+    return 0

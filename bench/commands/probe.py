@@ -1,0 +1,83 @@
+"""bench probe: linear probes of frozen features to the simulator state, pretrained vs random twins.
+
+Writes results/probe/probe.{csv,md,json,png}.  See bench/probe.py for the protocol.
+"""
+from __future__ import annotations
+
+
+def add_parser(sub):
+    p = sub.add_parser("probe", help="ridge probes from frozen features to the simulator state (pretrained vs random)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--profile", default="small", help="profile whose encoder weights are probed (default small)")
+    p.add_argument("--task", action="append", default=None, help="tasks (repeatable; default all twelve)")
+    p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep)")
+    p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
+    p.add_argument("--out", default=None, help="output folder (default results/probe)")
+    return p
+
+
+def run(args) -> int:
+    import csv
+    import io
+    from pathlib import Path
+
+    import torch
+
+    from bench import probe
+    from bench.errors import UserError
+    from bench.io import write_json, write_text
+    from bench.profiles import get_profile
+    from bench.provenance import REPO_ROOT, git_commit, machine, package_versions
+    from bench.registry import TASKS
+    from pretraining.corpus import TASK_NAMES
+
+    prof = get_profile(args.profile)
+    if prof.model_size != "full":
+        raise UserError(f"profile {prof.name!r} has no pretrained weights to probe",
+                        "use --profile small (weights made by `bench pretrain all`)")
+    tasks = [t for spec in (args.task or TASK_NAMES) for t in spec.split(",")]
+    for t in tasks:
+        TASKS.get(t)
+    try:
+        seeds = tuple(int(s) for s in args.seeds.split(","))
+    except ValueError:
+        raise UserError(f"bad --seeds {args.seeds!r}", "give comma-separated integers, e.g. 0,1") from None
+    rows = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
+            "sd": probe.sd_rows()}.get(args.rows)
+    if rows is None:
+        raise UserError(f"unknown --rows {args.rows!r}", "use all, backbones or sd")
+    from bench.build import profile_encoder
+
+    for row in rows:  # missing weights fail before any work
+        report = profile_encoder(row.encoder, prof).weights_report()
+        if not report.get("found"):
+            raise UserError(f"no weights for {row.label}: {report.get('problem', report.get('looks_in'))}",
+                            "run `bench pretrain all` (or git checkout -- weights/)")
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True))
+    out = Path(args.out) if args.out else REPO_ROOT / "results" / "probe"
+    summary = probe.summarise(results, tasks)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "r2", "val_r2", "alpha"])
+    w.writeheader()
+    for r in results:
+        w.writerow({k: r.get(k, "") for k in w.fieldnames})
+    write_text(out / "probe.csv", buf.getvalue())
+    win_lines = []
+    for a, b in probe.PAIRS + [("SD 1.5 small (d+m, t=0)", "SD 1.5 small, random U-Net (trained VAE)")]:
+        if a in summary and b in summary:
+            k, n = probe.wins(summary, a, b)
+            win_lines.append(f"- {a} beats {b} on {k} of {n} tasks")
+    caption = (f"Held-out R^2 of ridge probes to qpos (profile `{prof.name}`: small backbones pretrained here, "
+               f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
+               "Regenerate: `bench probe`.")
+    write_text(out / "probe.md", probe.markdown(summary, tasks, caption) + "\n" + "\n".join(win_lines) + "\n")
+    pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
+    if pairs:
+        probe.figure(summary, pairs, out / "probe.png")
+    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "summary": summary,
+                                    "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
+                                    "protocol": probe.__doc__})
+    print("\n".join(win_lines))
+    print(f"probe: wrote {out}/probe.md, .csv, .json, .png")
+    return 0
