@@ -67,3 +67,4 @@ TASKS: Registry = Registry("task", "suites", "list them with `bench list tasks`"
 ENCODERS: Registry = Registry("encoder", "encoders", "list them with `bench list encoders`")
 CONDITIONS: Registry = Registry("condition", "conditions", "list them with `bench list conditions`")
 METHODS: Registry = Registry("method", "bench.methods", "list them with `bench list methods`")
+RECIPES: Registry = Registry("recipe", "pretraining.recipes", "list them with `bench pretrain --list`")
