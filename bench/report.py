@@ -1,8 +1,9 @@
 """``bench report``: one static HTML page of what ``results/`` holds for a profile.
 
 Every grid with records (its table, each method against SCR, the comparison with the paper where the
-paper has numbers, per-task bar charts with CIs, learning and loss curves), the probe table when
-``results/probe/`` holds one, attention figures where they exist, and the provenance of the records
+paper has numbers, per-task bar charts with CIs, learning and loss curves), the profile's figures in
+``results/figures/<profile>/``, the probe table when ``results/probe/`` holds one, attention figures where
+they exist, and the provenance of the records
 (commits, package versions, machines).  Everything is built from the records at call time, the same way
 ``bench table`` builds it; images are PNG files in ``<page>_files/`` beside the page, so the folder can be
 copied or served as is.  No JavaScript, no network.
@@ -22,8 +23,10 @@ import pandas as pd
 from bench.errors import UserError
 from bench.io import write_text
 
-#: Where other commands leave figures that the report shows when present.
+#: Where other commands leave figures that the report shows when present: attention maps, and figures of
+#: a profile (``bench figure``: ``results/figures/<profile>/``).
 ATTENTION_DIRS = ("figures/attention", "attention")
+FIGURES_DIR = "figures"
 PROBE_DIR = "probe"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg")
 
@@ -31,7 +34,8 @@ CSS = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1800px; padding: 0 1em; color: #222; }
 h1 { font-size: 1.5em; } h2 { margin-top: 2em; border-bottom: 1px solid #ccc; } h3 { font-size: 1.05em; }
 table { border-collapse: collapse; font-size: 0.82em; margin: 0.6em 0; }
-th, td { border: 1px solid #ddd; padding: 2px 6px; } th { background: #f3f3f3; }
+th, td { border: 1px solid #ddd; padding: 2px 6px; white-space: nowrap; } th { background: #f3f3f3; }
+.scroll { overflow-x: auto; }
 td.r, th.r { text-align: right; } td.c, th.c { text-align: center; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption, .note { font-size: 0.85em; color: #555; } li.sub { margin-left: 2em; list-style: circle; }
@@ -92,11 +96,11 @@ def _table_html(block: list[str]) -> str:
 
     rows = ["<tr>" + "".join(f"<th{cls(j)}>{_inline(c)}</th>" for j, c in enumerate(header)) + "</tr>"]
     rows += ["<tr>" + "".join(f"<td{cls(j)}>{_inline(c)}</td>" for j, c in enumerate(_cells(r))) + "</tr>" for r in body]
-    return "<table>" + "".join(rows) + "</table>"
+    return '<div class="scroll"><table>' + "".join(rows) + "</table></div>"
 
 
 def frame_html(df: pd.DataFrame) -> str:
-    return df.to_html(index=False, escape=True, na_rep="\u2013", border=0)
+    return '<div class="scroll">' + df.to_html(index=False, escape=True, na_rep="\u2013", border=0) + "</div>"
 
 
 # --- pieces --------------------------------------------------------------------------------------------------
@@ -186,6 +190,21 @@ def _attention_section(results_dir: Path, profile: str, files: Path) -> str:
     return "\n".join(parts)
 
 
+def _figures_section(results_dir: Path, profile: str, files: Path) -> str:
+    folder = results_dir / FIGURES_DIR / profile
+    images = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES) \
+        if folder.is_dir() else []
+    if not images:
+        return ""
+    target = files / "figures"
+    target.mkdir(parents=True, exist_ok=True)
+    parts = ['<h2 id="figures">Figures</h2>']
+    for path in images:
+        shutil.copyfile(path, target / path.name)
+        parts.append(_figure(f"{files.name}/figures/{path.name}", str(path.relative_to(results_dir))))
+    return "\n".join(parts)
+
+
 def _counts(values: Iterable[str]) -> str:
     c = Counter(values)
     return "; ".join(f"{v} ({n})" for v, n in c.most_common())
@@ -238,15 +257,19 @@ def build_report(results_dir: str | Path = "results", profile: str = "tiny", out
             continue
         sections.append(_grid_section(grid, sub, results_dir, profile, files))
         toc.append((grid.name, f"{grid.name} ({grid.paper_table})"))
-    for key, title, text in (("probe", "Probe", _probe_section(results_dir)),
+    for key, title, text in (("figures", "Figures", _figures_section(results_dir, profile, files)),
+                             ("probe", "Probe", _probe_section(results_dir)),
                              ("attention", "Attention", _attention_section(results_dir, profile, files))):
         if text:
             sections.append(text)
             toc.append((key, title))
     records = list(frame["record"])
+    dirty = sum(str(r.get("git_commit", "")).endswith("-dirty") for r in records)
+    warn = (f'<p class="warn">{dirty} record(s) ran from a working tree with uncommitted changes (commit '
+            "ending in -dirty): the commit alone does not say what code produced them.</p>") if dirty else ""
     sections.append('<h2 id="provenance">Provenance</h2>'
                     '<p class="note">From the records: every distinct value with the number of records that '
-                    "carry it.</p>" + frame_html(provenance_frame(records)))
+                    "carry it.</p>" + warn + frame_html(provenance_frame(records)))
     toc.append(("provenance", "Provenance"))
 
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -60,6 +60,8 @@ def results(tmp_path_factory):
     (root / "probe" / "probe.csv").write_text("encoder,task,r2\nsd15,drawer-open,0.42\nclip,drawer-open,0.31\n")
     _png(root / "figures" / "attention" / "tiny-drawer-open-orca-seed0.png")
     _png(root / "figures" / "attention" / "paper-pen-orca-seed0.png")  # another profile's: not shown
+    _png(root / "figures" / "tiny" / "fig3a.png")
+    _png(root / "figures" / "paper" / "fig3a.png")
     return root
 
 
@@ -76,6 +78,7 @@ def test_the_page_holds_every_part(results, page):
     assert "not the paper&#x27;s numbers" in text or "not the paper's numbers" in text
     assert "<td>0.42</td>" in text and 'id="probe"' in text
     assert "tiny-drawer-open-orca-seed0.png" in text and "paper-pen-orca-seed0.png" not in text
+    assert 'id="figures"' in text and "figures/tiny/fig3a.png" in text and "figures/paper/" not in text
     commit = json.loads((RUNS / COPIED[0]).read_text())["git_commit"]
     assert 'id="provenance"' in text and commit in text and "mujoco" in text
     srcs = re.findall(r'<img src="([^"]+)"', text)
