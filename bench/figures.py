@@ -175,7 +175,9 @@ def _curve_panel(ax, sub: pd.DataFrame, grid: Grid, labels: dict, colors, style:
             ax.plot(epochs, means, marker="o", ms=4, lw=1.0, linestyle="-", color=color, label=label)
             ax.set_xticks(epochs)
             continue
-        ax.plot(epochs, means, marker="None", lw=1.2, linestyle="-", color=color, label=label)
+        # A series of one point in a figure of many would be an invisible line: give it a marker.
+        ax.plot(epochs, means, marker="o" if len(epochs) == 1 else "None", ms=4, lw=1.2, linestyle="-", color=color,
+                label=label)
         if kind == "metric":
             lo, hi = zip(*(_ci(list(g.get_group(e)["episodes"])) for e in epochs))
         else:

@@ -93,6 +93,18 @@ def test_many_evaluations_are_lines_with_ci_bands():
     plt.close(fig)
 
 
+def test_a_lone_point_among_many_stays_visible():
+    df = frame(8)
+    df = df[~((df["method"] == "orca") & (df["task"] == "pen"))]
+    lone = record("pen", "orca", 0, [80])
+    df = pd.concat([df, pd.DataFrame([dict(task="pen", method="orca", seed=0, status="ok", record=lone)])])
+    fig, style = figures.learning_curves_figure(GRID, df, "tiny")
+    assert style == "bands"
+    orca = [ln for ln in _axes(fig)[0].get_lines() if len(ln.get_xdata()) == 1]
+    assert len(orca) == 1 and orca[0].get_marker() == "o"
+    plt.close(fig)
+
+
 def test_loss_curves_follow_the_same_rule():
     fig, style = figures.learning_curves_figure(GRID, frame(1, losses=1), "tiny", kind="loss")
     assert style == "points"
