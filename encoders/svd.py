@@ -26,7 +26,7 @@ Full size (stabilityai/stable-video-diffusion-img2vid-xt configs, counted on the
 U-Net 1524.62M (down + mid blocks 664.76M, up blocks 855.16M; what runs up to mid, with the time
 embeddings and conv_in, 669.46M), VAE encoder 34.16M (same encoder as SD 1.5's; the temporal
 decoder is loaded but never run), CLIP ViT-H/14 image encoder with projection 632.08M.  What runs per frame:
-VAE encoder + image encoder + U-Net up to mid = 1335.69M.
+VAE encoder + image encoder + U-Net up to mid = 1335.70M (``bench.params.counted_parameters``).
 """
 from __future__ import annotations
 
@@ -93,6 +93,9 @@ def build_svd_modules(model_size: str, seed: int = 0, folder: Path | None = None
             vae = AutoencoderKLTemporalDecoder(**(VAE_TINY_CONFIG if tiny else VAE_FULL_CONFIG))
             unet = UNetSpatioTemporalConditionModel(**(UNET_TINY_CONFIG if tiny else UNET_FULL_CONFIG))
             image = CLIPVisionModelWithProjection(CLIPVisionConfig(**(IMAGE_TINY_CONFIG if tiny else IMAGE_FULL_CONFIG)))
+        # AlphaBlender's mix_factor is made by torch.Tensor([...]), which ignores a device context (meta
+        # builds for counting): put it where everything else is.
+        unet.to(torch.get_default_device())
         return vae, unet, image
     kw = lambda sub, base: {"variant": "fp16"} if not any(  # noqa: E731 - only the fp16 file is there
         (folder / sub / f"{base}{ext}").exists() for ext in (".safetensors", ".bin")) else {}

@@ -194,6 +194,12 @@ def test_sd3_full_size_counts():
         t5 = T5EncoderModel(T5Config(**m.T5_FULL))
     assert (n_params(tr), n_params(vae.encoder), n_params(clip_l), n_params(clip_g), n_params(t5)) == \
         (2028.33, 34.27, 123.65, 694.66, 4762.31)
+    from encoders._common import random_full_weights
+
+    with torch.device("meta"), random_full_weights():
+        enc = ENCODERS.get("sd3").build("full")
+        feats = enc.features(enc.prepare(torch.zeros(1, 256, 256, 3, dtype=torch.uint8)), torch.zeros(1, 334, 4096))
+    assert tuple(feats.shape) == (1, 1536, 16, 16)  # the last joint block's image tokens at 256 px
 
 
 def _write_clip_tokenizer(folder):
