@@ -22,6 +22,9 @@ def _commands():
             yield importlib.import_module(f"bench.commands.{info.name}")
 
 
+QUIET_HELP = "no progress bars or lines: print only the per-run summary lines (bench/progress.py)"
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # argparse's own errors: same one-line form, exit code 2
         raise UserError(message, f"see `{self.prog} --help`")
@@ -29,11 +32,16 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bench", description="orca-bench: conditions of a frozen diffusion model for robot control")
+    parser.add_argument("--quiet", dest="global_quiet", action="store_true", help=QUIET_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for module in _commands():
         p = module.add_parser(sub)
         p.set_defaults(_run=module.run)
+        try:  # also after the command (`bench sweep table1 --quiet`), unless the command defines its own
+            p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+        except argparse.ArgumentError:
+            pass
     return parser
 
 
@@ -42,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         args = build_parser().parse_args(argv)
+        if args.global_quiet or getattr(args, "quiet", False):
+            from bench.progress import set_quiet
+
+            set_quiet()  # an env var: sweep, evaluation and demo workers inherit it
         result = args._run(args)
         return int(result or 0)
     except UserError as e:

@@ -49,9 +49,9 @@ def history_index(lengths: list[int], history: int) -> torch.Tensor:
 def _chunked(fn, x: torch.Tensor, chunk: int = CHUNK, progress: str = "") -> torch.Tensor:
     idx = range(0, x.shape[0], chunk)
     if progress:
-        from tqdm import tqdm
+        from bench.progress import track
 
-        idx = tqdm(idx, desc=progress, unit="batch", leave=False)
+        idx = track(idx, progress, unit="batch")
     return torch.cat([fn(x[i:i + chunk]) for i in idx])
 
 

@@ -72,9 +72,9 @@ def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], vide
         model_seconds = 0.0
         steps = range(horizon)
         if progress:
-            from tqdm import tqdm
+            from bench.progress import track
 
-            steps = tqdm(steps, desc=progress, unit="step", leave=False)
+            steps = track(steps, progress, unit="step")
         for t in steps:
             raw = _raw_inputs(uses_pixels, envs, observations, profile.image_size)
             t0 = time.perf_counter()

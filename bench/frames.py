@@ -43,9 +43,9 @@ def demo_frames(spec, demos: DemoSet, size: int, cache: DiskCache | None = None,
     try:
         episodes = demos.episodes
         if progress:
-            from tqdm import tqdm
+            from bench.progress import track
 
-            episodes = tqdm(episodes, desc=f"frames {spec.name}", unit="demo", leave=False)
+            episodes = track(episodes, f"frames {spec.name}", unit="demo")
         for ep in episodes:
             def compute(ep=ep):
                 nonlocal env

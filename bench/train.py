@@ -75,9 +75,9 @@ def train(agent, data: DemoTensors, optimizer, epochs: int, batch_size: int, see
     losses = list(losses or [])
     epochs_iter = range(start_epoch + 1, epochs + 1)
     if progress:
-        from tqdm import tqdm
+        from bench.progress import track
 
-        epochs_iter = tqdm(epochs_iter, desc=progress, unit="epoch", initial=start_epoch, total=epochs, leave=False)
+        epochs_iter = track(epochs_iter, progress, unit="epoch", initial=start_epoch, total=epochs)
     for epoch in epochs_iter:
         losses.append(train_epoch(agent, data, optimizer, batch_size, seed, epoch, steps_per_epoch))
         if after_epoch is not None:

@@ -56,6 +56,11 @@ class ClipTextEncoder(nn.Module):
 
     def __init__(self, model, bpe):
         super().__init__()
+        # A frozen feature extractor computes no loss, and ``CLIPTextModel``'s class name maps to none of
+        # transformers' losses (its ``loss_type`` is None).  Reading ``loss_function`` then warns
+        # "`loss_type=None` was set in the config but it is unrecognized", and TorchScript reads every
+        # attribute of the modules it traces (the SD stages hold this encoder).  Say there is no loss.
+        model.loss_function = None
         self.model = model  # transformers.CLIPTextModel
         self.bpe = bpe
         self.hidden_size = int(model.config.hidden_size)
@@ -133,7 +138,8 @@ def build_text_encoder(folder: Path | None, seed: int = 0, hidden: int = 64) -> 
             model = CLIPTextModel(tiny_text_config(hidden=hidden))
         bpe = OpenClipBPE()
     else:
-        model = CLIPTextModel.from_pretrained(str(folder / "text_encoder"), use_safetensors=None)
+        # Computed in fp32 whatever the file holds (SD's fp16 variants, the small weights' fp16 text towers).
+        model = CLIPTextModel.from_pretrained(str(folder / "text_encoder"), use_safetensors=None).float()
         bpe = HFClipBPE(folder / "tokenizer")
     model.eval().requires_grad_(False)
     return ClipTextEncoder(model, bpe)

@@ -8,7 +8,6 @@ orientation, a model edit; relocate: ball and target positions, model edits) fro
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -21,16 +20,33 @@ from suites.mppi import MPCExpert, PlannerSettings, PlanningModel, Problem, Sens
 from suites.render import CameraFrames, physics_state, set_physics_state
 
 
-def _make_gym(env_id: str):
-    import gymnasium as gym
+#: The notice gymnasium-robotics 1.2.1-1.4.2 prints to stderr when imported (via farama_notifications):
+#: the *Dense-v1* Adroit rewards changed in 1.2.1.  Nothing here uses them: the tasks are the sparse
+#: ``AdroitHandPen-v1`` / ``AdroitHandRelocate-v1``, the metric is the goal flag, and the pinned version is
+#: in every record.  So this one notice is dropped; any other notice still prints.
+_DENSE_REWARD_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 environment's reward functions were updated"
+
+
+def _import_gymnasium_robotics():
+    try:
+        from farama_notifications import notifications
+    except ImportError:
+        notifications = {}
+    own = notifications.get("gymnasium_robotics", {})
+    for version, text in list(own.items()):
+        if isinstance(text, str) and text.startswith(_DENSE_REWARD_NOTICE):
+            del own[version]
     import gymnasium_robotics
 
-    gym.register_envs(gymnasium_robotics)
-    with warnings.catch_warnings():
-        # gymnasium-robotics warns that *Dense-v1 rewards changed; the success rule does not use them.
-        warnings.simplefilter("ignore")
-        # unwrapped: no TimeLimit or order checks, the harness owns the horizon.
-        return gym.make(env_id).unwrapped
+    return gymnasium_robotics
+
+
+def _make_gym(env_id: str):
+    import gymnasium as gym
+
+    gym.register_envs(_import_gymnasium_robotics())
+    # unwrapped: no TimeLimit or order checks, the harness owns the horizon.
+    return gym.make(env_id).unwrapped
 
 
 class AdroitEnv(TaskEnv):

@@ -5,7 +5,8 @@
   bench demos import FILE --task TASK
 
 Generation runs each task's expert from seeds start, start+1, ... until ``count`` episodes pass the task's
-quality bar (a failing seed is skipped and recorded), one process per task (spawn), a progress bar each.
+quality bar (a failing seed is skipped and recorded), one process per task (spawn), a progress bar each
+(plain lines off a terminal, see bench/progress.py).
 Every finished episode is saved, so a killed run resumes where it stopped; an existing set with fewer
 episodes than asked for is extended.  Files: data/demos/<task>.npz + .json (see suites/demos.py).
 """
@@ -68,9 +69,8 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
     """Generate (or extend, or resume) one task's demo set; returns a summary.  Runs in a worker process."""
     import json
 
-    from tqdm import tqdm
-
     from bench.io import write_json
+    from bench.progress import Progress
     from bench.registry import TASKS
     from suites.demos import DemoSet, generate_demos, with_meta
 
@@ -97,8 +97,8 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
         done = len(prev.episodes)
         # A kill between an episode's log entry and its save: that seed runs again, log it once.
         log = [e for e in log if e["seed"] < int(prev.meta.get("next_seed", start_seed))]
-    bar = tqdm(total=count, initial=done, position=position, desc=f"{name:22s}", leave=True, disable=not progress,
-               dynamic_ncols=True)
+    bar = Progress(f"{name:22s}", total=count, unit="demo", initial=done, position=position, leave=True,
+                   disable=not progress)
     t_last = [time.time()]
 
     def on_episode(ep, quality, kept):

@@ -27,7 +27,7 @@ def add_parser(sub):
     p.add_argument("--force", action="store_true", help="redo runs whose record exists")
     p.add_argument("--video", type=int, default=0, metavar="N", help="write videos of N episodes of the last evaluation")
     p.add_argument("--eval-workers", type=int, default=None, help="evaluation worker processes (default: profile)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or lines: only the per-run summary lines")
     return p
 
 
