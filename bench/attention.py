@@ -331,7 +331,7 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
     from bench.cache import cache_root
     from bench.frames import demo_frames
     from bench.io import load_torch
-    from suites.demos import load_demos
+    from bench.demo_source import run_demos
 
     notes = notes if notes is not None else []
     state = None
@@ -349,8 +349,11 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
     if cfg.condition is None:
         raise_user(f"method {cfg.method.name!r} has no condition, so its encoder has no cross-attention to show",
                    "choose an SD-based method: scr, text-simple, coop, tadp, orca, ...")
-    demos = load_demos(cfg.task.name, cfg.profile.demos_for(cfg.task.suite))
+    demos = run_demos(cfg)  # the run's own demonstrations (profile.demo_source)
     encoder = build_encoder(cfg)
+    if not hasattr(encoder, "unet"):
+        raise_user(f"encoder {cfg.encoder.name!r} has no U-Net cross-attention to capture",
+                   "choose a method on SD 1.5 (SD 3's joint attention is not captured by bench attention)")
 
     def all_frames() -> torch.Tensor:  # what the runner gives conditions (TADP inverts on these)
         return torch.from_numpy(demo_frames(cfg.task, demos, cfg.profile.image_size))
