@@ -140,6 +140,13 @@ class SD3Text(nn.Module):
     def token_labels(self, prompt: str) -> list[str]:
         return self._labels(prompt)
 
+    # The learnable-token conditions (CoOp, ORCA, TADP) edit SD 1.5's single CLIP token rows: refused here.
+    def _refuse(self, *args, **kwargs):
+        raise UserError("SD 3's three text encoders take fixed prompts only; this condition edits SD 1.5's CLIP "
+                        "token rows", "pair sd3 with null, text-simple or text-caption")
+
+    token_ids = word_ids = token_embeddings = encode_embeddings = _refuse
+
 
 def _tiny_tokenizers(t5_length: int):
     from encoders.text import BOS_ID, EOS_ID, OpenClipBPE

@@ -176,6 +176,10 @@ def test_sd3_refuses_contexts_of_other_text_encoders(sd3):
         sd3.features(x, torch.zeros(2, 77, 64))
     with pytest.raises(UserError, match="out of range"):
         dataclasses.replace(ENCODERS.get("sd3"), blocks=(5,)).build("tiny", 0)
+    from bench.build import build_condition, resolve_run
+
+    with pytest.raises(UserError, match="fixed prompts only"):
+        build_condition(resolve_run("pen", "sd3+coop", 0, "tiny"), sd3, lambda: None)
     with pytest.raises(UserError, match="block indices"):
         dataclasses.replace(ENCODERS.get("sd3"), blocks="last")
 
