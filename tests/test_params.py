@@ -93,3 +93,16 @@ def test_the_count_does_not_depend_on_traces_or_earlier_calls():
             frame_features(enc, cond, torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
     assert params.counted_parameters(enc, cond, probe) == before
     assert before["total"] > 0 and before["not_run"] > 0  # the VAE decoder and up blocks
+
+
+def test_efficiency_table_reads_the_records_counts():
+    from bench import tables
+
+    record = {"train": {"learnable_params": {"policy": 9, "compression": 9, "condition": 10_621_440, "encoder": 0},
+                        "frozen_params": 1_066_000_000,  # the whole pipeline: not Table F's count
+                        "counted_params": {"total": 480_082_560, "learnable": 10_621_440}},
+              "timings": {"ms_per_frame": 9.0, "ms_per_frame_batch1": 48.2}}
+    assert tables.total_params(record) == 480_082_560 and tables.learnable_params(record) == 10_621_440
+    assert tables.latency_ms(record) == 48.2
+    del record["train"]["counted_params"], record["timings"]["ms_per_frame_batch1"]
+    assert tables.total_params(record) == 1_066_000_000 + 10_621_440 and tables.latency_ms(record) == 9.0
