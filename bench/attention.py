@@ -308,14 +308,9 @@ def shown_maps(result: AttentionResult, rows: list[tuple[str, list[int]]], kind:
 # -- a figure for a run (what `bench attention` calls) ---------------------------------------------------
 def checkpoint_for(run: str | Path) -> Path:
     """A checkpoint path from ``--run``: the checkpoint itself, or the record JSON of the run."""
-    path = Path(run)
-    if path.suffix == ".json":
-        parts = path.parts
-        if "runs" not in parts:
-            raise_user(f"record {str(path)!r} is not under a results/runs/ folder",
-                       "give the run's checkpoint (results/checkpoints/...pt) instead")
-        i = len(parts) - 1 - parts[::-1].index("runs")
-        path = Path(*parts[:i], "checkpoints", *parts[i + 1 :]).with_suffix(".pt")
+    from bench.runkey import checkpoint_for as key_checkpoint
+
+    path = key_checkpoint(run)  # the run key's checkpoint of a record (bench.runkey), or the .pt given
     if not path.exists():
         raise_user(f"no checkpoint at {str(path)!r}",
                    "give a checkpoint written by `bench run` (results/checkpoints/...pt) or its record JSON")
@@ -330,13 +325,14 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
     from bench.build import build_condition, build_encoder, resolve_run
     from bench.cache import cache_root
     from bench.frames import demo_frames
-    from bench.io import load_torch
     from bench.demo_source import run_demos
 
     notes = notes if notes is not None else []
     state = None
     if run:
-        ck = load_torch(checkpoint_for(run))
+        from bench.checkpoint import load_final
+
+        ck = load_final(checkpoint_for(run))
         for given, saved, what in ((task, ck["task"], "task"), (method, ck["method"], "method")):
             if given and given != saved:
                 raise_user(f"--{what} {given!r} but the run is {what} {saved!r}", f"drop --{what} or pass {saved!r}")

@@ -68,10 +68,12 @@ class RunConfig:
 
 
 def profile_encoder(name: str, profile: Profile):
-    """The registered encoder config with the profile's ``encoder_defaults`` that it has applied."""
+    """The registered encoder config with the profile's ``encoder_defaults`` that it has applied, then the
+    profile's ``encoder_settings`` for this encoder name (the small profile's pretrained weights)."""
     enc = ENCODERS.get(name)
     names = {f.name for f in dataclasses.fields(enc) if f.init}
-    return override(enc, {k: v for k, v in profile.encoder_defaults.items() if k in names}, "profile.encoder_defaults.")
+    enc = override(enc, {k: v for k, v in profile.encoder_defaults.items() if k in names}, "profile.encoder_defaults.")
+    return override(enc, profile.encoder_settings.get(name, {}), f"profile.encoder_settings.{name}.")
 
 
 def get_method(name: str) -> Method:
@@ -102,7 +104,7 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     meth = get_method(method)
     prof = get_profile(profile) if isinstance(profile, str) else profile
     sections = split_sections(overrides or {}, SECTIONS)
-    prof = override(prof, sections["profile"], "profile.")
+    prof = override(prof, sections["profile"], "profile.").validate(suites={t.suite for t in TASKS})
     if spec.suite not in prof.demos or spec.suite not in prof.eval_episodes:
         raise UserError(f"profile {prof.name!r} sets no demos/eval_episodes for suite {spec.suite!r}",
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
@@ -180,7 +182,7 @@ def build_condition(cfg: RunConfig, encoder, frames: Callable[[], torch.Tensor],
         text=getattr(encoder, "text", None), encoder=encoder, frames=frames,
         model_size=cfg.profile.model_size, seed=cfg.seed,
         textual_inversion_steps=cfg.profile.textual_inversion_steps,
-        cache_dir=cache_dir or str(cache_root() / "conditions"), extra=dict(extra or {}),
+        cache_dir=cache_dir or str(cache_root() / "conditions"), extra=dict(extra or {}), profile=cfg.profile,
     )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)

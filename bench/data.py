@@ -71,11 +71,27 @@ def encoder_key(cfg, encoder, probe: torch.Tensor | None = None) -> dict:
     return key
 
 
-def frames_set_key(cfg, demos: DemoSet) -> dict:
-    from suites.render import RENDER_SETTINGS
+def prepare_key(cfg, encoder_key_: dict) -> dict:
+    """The key of the encoder's ``prepare`` stage (SD: the VAE latents): the encoder key restricted to the
+    config fields ``prepare`` reads (``EncoderConfig.prepare_fields``; all of them when the encoder does not
+    say), so ablations of later stages (SD timestep, layers, noise) share one entry per frame."""
+    fields = getattr(type(cfg.encoder), "prepare_fields", None)
+    if fields is None:
+        return {**encoder_key_, "stage": "encoder.prepare"}
+    config = encoder_key_["encoder"]
+    return {**encoder_key_, "encoder": {"class": config["class"], **{f: config[f] for f in fields}},
+            "stage": "encoder.prepare"}
 
-    return {"task": cfg.task.name, "demos": demos.checksum(), "seeds": [e.seed for e in demos.episodes],
-            "size": cfg.profile.image_size, "camera": cfg.task.camera, "render": RENDER_SETTINGS}
+
+def frames_set_key(cfg, demos: DemoSet) -> dict:
+    """The demo frames' identity: every episode's frame-cache key (states, camera, orientation, size,
+    render settings, MuJoCo version; ``bench.frames.frames_key``), so features never outlive their frames."""
+    from bench.frames import frames_key
+    from bench.io import stable_hash
+
+    size = cfg.profile.image_size
+    return {"task": cfg.task.name, "size": size,
+            "episodes": [stable_hash(frames_key(cfg.task, ep, size)) for ep in demos.episodes]}
 
 
 def encoder_inputs(cfg, demos: DemoSet, frames: np.ndarray | None) -> torch.Tensor:
@@ -127,15 +143,16 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     frames = demo_frames(cfg.task, demos, cfg.profile.image_size, progress=progress) if uses_pixels else None
     t_frames = time.time() - t0
     raw = encoder_inputs(cfg, demos, frames)
-    base_key = {"frames": frames_set_key(cfg, demos) if uses_pixels else {"demos": demos.checksum()},
-                **encoder_key(cfg, encoder, raw[:1])}
+    frames_id = frames_set_key(cfg, demos) if uses_pixels else {"demos": demos.checksum()}
+    enc_key = encoder_key(cfg, encoder, raw[:1])
+    base_key = {"frames": frames_id, **enc_key}
+    prepared_key = {"frames": frames_id, **prepare_key(cfg, enc_key)}
     cache = DiskCache("features")
     cond_inputs = None
     label = f"features {cfg.task.name}/{cfg.method.name}" if progress else ""
     learnable = trains_upstream(encoder, condition)
     with torch.no_grad():
         shape = tuple(frame_features(encoder, condition, raw[:1]).shape[1:])
-    prepared_key = {**base_key, "stage": "encoder.prepare"}
     if learnable:
         enc_inputs = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
         if condition is not None and condition.prepare(raw[:1]) is not None:
@@ -152,4 +169,6 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     hist = history_index([len(e) for e in demos.episodes], cfg.profile.history)
     timings = {"seconds_frames": round(t_frames, 2), "seconds_features": round(time.time() - t0 - t_frames, 2),
                "feature_cache_hits": cache.hits, "feature_cache_misses": cache.misses}
+    if cache.healed:
+        timings["feature_cache_healed"] = len(cache.healed)
     return DemoTensors(enc_inputs, cond_inputs, proprio, actions, hist, not learnable, timings), shape

@@ -117,7 +117,7 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(spec: AgentSpec) -> None:
     import os
 
-    from bench.sweep import die_with_parent
+    from bench.procs import die_with_parent
 
     die_with_parent()
     torch.set_num_threads(1)

@@ -77,6 +77,11 @@ class Profile:
     #: Where the training demonstrations come from: "generated" (this bench's experts, data/demos/) or
     #: "imported" (CortexBench episodes from `bench demos import`, frames kept; bench/demo_source.py).
     demo_source: Literal["generated", "imported"] = "generated"
+    #: Settings per registered encoder name, applied before the method's options and ``--set encoder.*`` (and to
+    #: the visual encoders conditions build, e.g. ORCA's DINOv2): the ``small`` profile points every backbone
+    #: at its pretrained small weights (weights/, `bench pretrain`) and their input size.  Paths relative to
+    #: the repository stay relative in records.
+    encoder_settings: dict = field(default_factory=dict)
 
     def demos_for(self, suite: str) -> int:
         return int(self.demos[suite])
@@ -97,6 +102,12 @@ class Profile:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def validate(self, suites=None) -> "Profile":
+        """Every checked field in range (``FIELD_MINIMUMS``, ``SUITE_FIELDS``), per-suite keys among
+        ``suites`` when given; UserError naming the first bad setting and its fix.  Called when a run's
+        config is resolved (bench.build.resolve_run), before any work."""
+        return check_profile(self, suites)
 
 
 PROFILES: dict[str, Profile] = {
@@ -149,6 +160,99 @@ PROFILES: dict[str, Profile] = {
         textual_inversion_steps=20,
     ),
 }
+
+
+#: Smallest allowed value of each numeric field (a field not named here is not range-checked).
+FIELD_MINIMUMS: dict[str, tuple[float, str]] = {
+    "image_size": (8, "frames of at least 8 px (the SD VAE downsamples 8x)"),
+    "epochs": (1, "at least one epoch"),
+    "eval_every": (1, "evaluate every 1 or more epochs"),
+    "eval_seed": (0, "a non-negative seed"),
+    "history": (1, "at least the current frame"),
+    "batch_size": (2, "at least 2 (the policy's BatchNorm needs two samples)"),
+    "steps_per_epoch": (0, "0 (a full pass) or more"),
+    "upstream_steps_per_epoch": (0, "0 (steps_per_epoch) or more"),
+    "upstream_batch_size": (0, "0 (batch_size) or at least 2"),
+    "compression_channels": (1, "at least one channel"),
+    "policy_hidden": (1, "at least one unit"),
+    "policy_layers": (1, "at least one layer"),
+    "textual_inversion_steps": (0, "0 or more"),
+    "torch_threads": (0, "0 (torch's default) or more"),
+    "eval_workers": (1, "at least one worker"),
+    "eval_batch": (1, "at least one episode per batch"),
+}
+#: Per-suite mappings: the smallest value allowed for each suite's entry.
+SUITE_FIELDS: dict[str, tuple[int, str]] = {
+    "demos": (1, "at least one demonstration"),
+    "eval_episodes": (1, "at least one episode"),
+    "eval_horizon": (0, "0 (the task's horizon) or more steps"),
+}
+
+
+def check_profile(p: Profile, suites=None) -> Profile:
+    from bench.errors import UserError
+
+    def bad(key: str, value, rule: str):
+        return UserError(f"bad value {value!r} for profile.{key} (profile {p.name!r})", f"give {rule}")
+
+    for key, (least, rule) in FIELD_MINIMUMS.items():
+        value = getattr(p, key, None)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise bad(key, value, rule)
+    if p.upstream_batch_size == 1:
+        raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
+    if not isinstance(p.lr, (int, float)) or not p.lr > 0 or p.lr == float("inf"):
+        raise bad("lr", p.lr, "a positive learning rate, e.g. 1e-3")
+    if not p.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in p.seeds):
+        raise bad("seeds", p.seeds, "non-negative integer seeds, e.g. 0,1,2")
+    known = sorted(suites) if suites is not None else None
+    for key, (least, rule) in SUITE_FIELDS.items():
+        mapping = getattr(p, key)
+        for suite, value in mapping.items():
+            if known is not None and suite not in known:
+                raise UserError(f"unknown suite {suite!r} in profile.{key} (profile {p.name!r})",
+                                f"use suites among: {', '.join(known)}")
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise bad(f"{key}[{suite!r}]", value, f"{rule} for {suite}")
+    return p
+
+
+#: The small profile's backbones: pretrained here by `bench pretrain` (pretraining/, weights/<name>/ with a model
+#: card each), loaded by the same code as real weights.  ORCA's DINOv2 slot (dinov2-base) takes dinov2-small,
+#: whose width (64) matches the small text encoder's as DINOv2-base's 768 matches SD's.
+SMALL_WEIGHTS = {
+    "sd15": {"weights": "weights/sd15-small"},
+    "sd-vae": {"weights": "weights/sd15-small"},
+    "clip": {"weights": "weights/clip-small"},
+    "vc1": {"weights": "weights/vc1-small/vc1_small.pth", "resize": 64, "crop": 64},
+    "dinov2-base": {"weights": "weights/dinov2-small", "resize": 64, "crop": 64},
+    "dinov2-small": {"weights": "weights/dinov2-small", "resize": 64, "crop": 64},
+    "siglip": {"weights": "weights/siglip-small"},
+}
+
+PROFILES["small"] = Profile(
+    name="small",
+    # "full": weights are loaded from disk through the real loaders (here: the small pretrained ones).
+    model_size="full",
+    image_size=64,
+    demos={"dmc": 5, "metaworld": 5, "adroit": 2},
+    # Every method gets the same updates at the same batch (no upstream cap): sized by the learnable
+    # conditions' step, which runs the U-Net forward and backward (README, "The small profile").
+    epochs=30,
+    eval_every=10,
+    eval_episodes={"dmc": 5, "metaworld": 10, "adroit": 10},
+    history=3,
+    batch_size=32,
+    steps_per_epoch=20,
+    lr=1e-3,
+    compression_channels=32,
+    torch_threads=1,
+    seeds=(0, 1, 2),
+    textual_inversion_steps=100,
+    encoder_settings=SMALL_WEIGHTS,
+)
 
 
 def get_profile(name: str) -> Profile:

@@ -109,11 +109,15 @@ def profile_records(results_dir: str | Path, label: str, status: str | None = No
 
     root = Path(results_dir) / "runs" / label
     kept: dict[tuple[str, str, int], dict[str, Any]] = {}
-    for path in sorted(root.rglob("seed*.json")):
+    import re
+
+    # A run's own file (seed<k>.json) first: it is the one kept, and named, when a stray copy is there too.
+    paths = sorted(root.rglob("seed*.json"), key=lambda p: (re.fullmatch(r"seed\d+\.json", p.name) is None, str(p)))
+    for path in paths:
         try:
             rec = read_record(path)
-        except UserError as e:
-            warn(f"skipping unreadable record {path}: {e.problem}")
+        except UserError as e:  # its problem names the file
+            warn(f"skipping an unreadable record: {e.problem}")
             continue
         if status is not None and rec["status"] != status:
             continue

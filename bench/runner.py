@@ -16,33 +16,32 @@ from typing import Any
 import torch
 
 from bench.build import RunConfig, build_agent, build_condition, build_encoder, resolve_run
+from bench.checkpoint import Checkpointer
 from bench.data import build_tensors
 from bench.errors import UserError
 from bench.evaluate import AgentSpec, Evaluator, write_video
-from bench.io import load_torch, save_torch, stable_hash
+from bench.io import check_writable_dir, set_aside
+from bench.params import counted_parameters, probe_input
+from bench.perf import frame_latency_ms
+from bench.precision import autocast, device_type
 from bench.provenance import git_commit, machine, package_versions
-from bench.records import SCHEMA_VERSION, read_record, record_path, write_record
+from bench.records import SCHEMA_VERSION, read_record, write_record
+from bench.runkey import RunKey, profile_label
 from bench.tracking import Tracker
 from bench.train import make_optimizer, train
 from suites.render import RENDER_SETTINGS
 
-
-def profile_label(cfg: RunConfig) -> str:
-    """The profile's name, plus a hash of any result-changing overrides: runs with other settings never
-    share a record path with (and are never skipped as) the profile's own runs."""
-    changed = {k: v for k, v in cfg.overrides().items() if not k.startswith("logging.")}
-    return cfg.profile.name if not changed else f"{cfg.profile.name}-{stable_hash(changed, 8)}"
+__all__ = ["profile_label", "run_record_path", "checkpoint_path", "execute", "run_one", "current_ok_record",
+           "record_is_current", "protocol", "torch_threads"]
 
 
 def run_record_path(results_dir: str | Path, cfg: RunConfig) -> Path:
-    return record_path(results_dir, profile_label(cfg), cfg.task.suite, cfg.task.name, cfg.method.name, cfg.seed)
+    return RunKey.of(cfg, results_dir).record
 
 
 def checkpoint_path(results_dir: str | Path, cfg: RunConfig, partial: bool = False) -> Path:
-    p = run_record_path(results_dir, cfg)
-    rel = p.relative_to(Path(results_dir) / "runs")
-    out = Path(results_dir) / "checkpoints" / rel.with_suffix(".partial.pt" if partial else ".pt")
-    return out
+    key = RunKey.of(cfg, results_dir)
+    return key.partial if partial else key.checkpoint
 
 
 def protocol(cfg: RunConfig) -> dict[str, Any]:
@@ -60,12 +59,13 @@ def protocol(cfg: RunConfig) -> dict[str, Any]:
     }
 
 
-def _base_record(cfg: RunConfig) -> dict[str, Any]:
+# --- the record builder ----------------------------------------------------------------------------------
+def _base_record(cfg: RunConfig, key: RunKey | None = None) -> dict[str, Any]:
     return {
         "schema": SCHEMA_VERSION, "status": "running", "best": None,
         "metric": {"name": cfg.task.metric_name(), "rule": cfg.task.metric_rule()},
         "task": cfg.task.name, "suite": cfg.task.suite, "method": cfg.method.name, "seed": cfg.seed,
-        "profile": profile_label(cfg), "profile_base": cfg.profile.name,
+        "profile": key.label if key is not None else profile_label(cfg), "profile_base": cfg.profile.name,
         "method_spec": {"encoder": cfg.method.encoder, "condition": cfg.method.condition,
                         "label": cfg.method.label, "finetune": cfg.method.finetune,
                         "backbone": type(cfg.encoder).backbone},
@@ -75,114 +75,141 @@ def _base_record(cfg: RunConfig) -> dict[str, Any]:
     }
 
 
+def _finish_record(record: dict[str, Any], schedule: "EvalSchedule", losses: list[float], data_timings: dict,
+                   t_start: float) -> dict[str, Any]:
+    evaluations = schedule.evaluations
+    best = max(evaluations, key=lambda e: e["mean"])
+    record.update(status="ok", best=best["mean"], best_epoch=best["epoch"], last=evaluations[-1]["mean"],
+                  evaluations=evaluations)
+    record["train"]["loss"] = losses
+    latency = schedule.latency
+    record["timings"] = {**data_timings, **{k: round(v, 2) for k, v in schedule.timings.items()},
+                         "seconds_total": round(time.time() - t_start, 2),
+                         # Encoder + condition + policy forward per frame during evaluation (batched over
+                         # the lockstep episodes; rendering and physics excluded).
+                         "ms_per_frame": round(sum(latency) / len(latency), 3) if latency else None}
+    if schedule.videos:
+        record["videos"] = schedule.videos
+    return record
+
+
+def _failed_record(cfg: RunConfig, key: RunKey, e: BaseException) -> dict[str, Any]:
+    record = _base_record(cfg, key)
+    record.update(status="failed", error={
+        "type": type(e).__name__,
+        "message": e.problem + (f" -- {e.fix}" if e.fix else "") if isinstance(e, UserError) else str(e),
+        "user_error": isinstance(e, UserError),
+        "traceback": traceback.format_exc(limit=20),
+    })
+    return record
+
+
+# --- the training loop: evaluation, videos, tracking and the resume point after each epoch --------------
+class EvalSchedule:
+    """Called after every epoch: evaluates on the profile's evaluation epochs, writes videos of the last
+    one, logs, and saves the resume point (what the old closure did with five outer variables)."""
+
+    def __init__(self, cfg: RunConfig, key: RunKey, evaluator: Evaluator, tracker: Tracker, checkpointer: Checkpointer,
+                 agent, optimizer, video_episodes: int = 0, evaluations: list | None = None):
+        self.cfg, self.key, self.evaluator, self.tracker = cfg, key, evaluator, tracker
+        self.checkpointer, self.agent, self.optimizer = checkpointer, agent, optimizer
+        self.video_episodes = video_episodes
+        self.epochs = set(cfg.profile.eval_epochs())
+        self.episodes = cfg.profile.eval_episodes_for(cfg.task.suite)
+        self.evaluations: list[dict] = list(evaluations or [])
+        self.timings = {"seconds_train": 0.0, "seconds_eval": 0.0}
+        self.videos: list[str] = []
+        self.latency: list[float] = []
+        self._t_train = time.time()
+
+    def __call__(self, epoch: int, losses: list[float]) -> None:
+        self.tracker.log(epoch, {"train/loss": losses[-1]})
+        if epoch not in self.epochs:
+            return
+        self.timings["seconds_train"] += time.time() - self._t_train
+        t_eval = time.time()
+        last = epoch == self.cfg.profile.epochs
+        eps = self.evaluator(self.episodes, self.video_episodes if last else 0)
+        for ep in eps:
+            frames = ep.pop("_video", None)
+            if frames is not None:
+                self.videos.append(str(write_video(self.key.video(ep["seed"]), frames)))
+        mean = float(sum(e["metric"] for e in eps) / len(eps))
+        self.latency.append(self.evaluator.last_ms_per_frame)
+        self.evaluations.append({"epoch": epoch, "mean": mean, "train_loss": losses[-1], "episodes": eps})
+        self.tracker.log(epoch, {"eval/mean": mean})
+        self.timings["seconds_eval"] += time.time() - t_eval
+        if not last:
+            self.checkpointer.save_partial(epoch, losses, self.evaluations, self.agent, self.optimizer)
+        self._t_train = time.time()
+
+
+def _train_budget(cfg: RunConfig, data) -> tuple[int, int]:
+    """(steps per epoch, batch size): the profile's, or its upstream caps when features are not cached."""
+    steps_per_epoch, batch_size = cfg.profile.steps_per_epoch, cfg.profile.batch_size
+    if not data.cached_features:
+        steps_per_epoch = cfg.profile.upstream_steps_per_epoch or steps_per_epoch
+        batch_size = cfg.profile.upstream_batch_size or batch_size
+    full_pass = -(-len(data) // batch_size)
+    return (min(steps_per_epoch, full_pass) if steps_per_epoch else full_pass), batch_size
+
+
 def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool = False,
             video_episodes: int = 0, eval_workers: int | None = None) -> dict[str, Any]:
     """Run ``cfg`` to completion (resuming a checkpoint if one exists) and return the ok record."""
     from bench.demo_source import run_demos
 
     t_start = time.time()
-    record = _base_record(cfg)
+    key = RunKey.of(cfg, results_dir)
+    record = _base_record(cfg, key)
     demos = run_demos(cfg)  # profile.demo_source: generated here, or imported CortexBench episodes
     record["demos"] = {"checksum": demos.checksum(), "count": len(demos.episodes),
                        "seeds": [e.seed for e in demos.episodes], "expert": demos.meta.get("expert", {})}
     torch.manual_seed(cfg.seed)
     encoder = build_encoder(cfg)
     frames_fn = _demo_frames_fn(cfg, demos)
-    condition_extra = {"demos": demos.checksum(), "image_size": cfg.profile.image_size}
-    condition = build_condition(cfg, encoder, frames_fn, extra=condition_extra)
-    data, fshape = build_tensors(cfg, demos, encoder, condition, progress=progress)
+    condition_extra = {"demos": demos.checksum(), "image_size": cfg.profile.image_size,
+                       "precision": cfg.profile.precision}
+    with autocast(cfg.profile.precision, device_type(encoder)):  # frozen features, TADP's inversion
+        condition = build_condition(cfg, encoder, frames_fn, extra=condition_extra)
+        data, fshape = build_tensors(cfg, demos, encoder, condition, progress=progress)
     action_dim = int(data.actions.shape[1])
     agent = build_agent(cfg, encoder, condition, fshape, action_dim)
     optimizer = make_optimizer(agent, cfg.profile.lr)
     record["train"] = {"learnable_params": agent.learnable_parameter_groups(),
                        "frozen_params": sum(p.numel() for p in agent.parameters() if not p.requires_grad),
-                       "samples": len(data), "cached_features": data.cached_features, "feature_shape": list(fshape)}
-
-    steps_per_epoch, batch_size = cfg.profile.steps_per_epoch, cfg.profile.batch_size
-    if not data.cached_features:
-        steps_per_epoch = cfg.profile.upstream_steps_per_epoch or steps_per_epoch
-        batch_size = cfg.profile.upstream_batch_size or batch_size
-    full_pass = -(-len(data) // batch_size)
-    steps_per_epoch = min(steps_per_epoch, full_pass) if steps_per_epoch else full_pass
+                       "samples": len(data), "cached_features": data.cached_features, "feature_shape": list(fshape),
+                       # Table F's counts: the modules that run on a frame, text encoder excluded (bench/params.py).
+                       "counted_params": counted_parameters(encoder, condition, probe_input(cfg, demos))}
+    steps_per_epoch, batch_size = _train_budget(cfg, data)
     record["train"].update(steps_per_epoch=steps_per_epoch, batch_size=batch_size)
-    partial = checkpoint_path(results_dir, cfg, partial=True)
-    start_epoch, losses, evaluations = 0, [], []
-    if partial.exists():
-        ck = load_torch(partial)
-        if ck.get("config") == cfg.to_dict():
-            agent.load_trainable_state(ck["agent"])
-            optimizer.load_state_dict(ck["optimizer"])
-            start_epoch, losses, evaluations = ck["epoch"], ck["losses"], ck["evaluations"]
-            record["resumed_from_epoch"] = start_epoch
 
+    checkpointer = Checkpointer(key, cfg.to_dict())
+    resume = checkpointer.resume(agent, optimizer)
+    if resume.epoch:
+        record["resumed_from_epoch"] = resume.epoch
     spec = AgentSpec(cfg.task.name, cfg.method.name, cfg.seed, cfg.profile.name, cfg.overrides(), fshape, action_dim,
                      condition_extra)
     workers = eval_workers if eval_workers is not None else cfg.profile.eval_workers
-    eval_epochs = set(cfg.profile.eval_epochs())
-    episodes = cfg.profile.eval_episodes_for(cfg.task.suite)
-    timings = {"seconds_train": 0.0, "seconds_eval": 0.0}
-    videos: list[str] = []
-    latency: list[float] = []
-
-    run_name = f"{cfg.profile.name}/{cfg.task.name}/{cfg.method.name}/seed{cfg.seed}"
-    tracker = Tracker(cfg.logging, run_name, Path(results_dir), cfg.to_dict())
+    tracker = Tracker(cfg.logging, key.name, Path(results_dir), cfg.to_dict())
     if tracker.where:
         record["logging"] = tracker.where
     with Evaluator(agent, cfg, spec, workers, progress=progress) as evaluator:
-        t_train = time.time()
-
-        def after_epoch(epoch: int, epoch_losses: list[float]) -> None:
-            nonlocal t_train
-            tracker.log(epoch, {"train/loss": epoch_losses[-1]})
-            if epoch not in eval_epochs:
-                return
-            timings["seconds_train"] += time.time() - t_train
-            t_eval = time.time()
-            last = epoch == cfg.profile.epochs
-            eps = evaluator(episodes, video_episodes if last else 0)
-            for i, ep in enumerate(eps):
-                frames = ep.pop("_video", None)
-                if frames is not None:
-                    vp = Path(results_dir) / "videos" / cfg.profile.name / cfg.task.name / cfg.method.name / \
-                        f"seed{cfg.seed}_ep{ep['seed']}.mp4"
-                    videos.append(str(write_video(vp, frames)))
-            mean = float(sum(e["metric"] for e in eps) / len(eps))
-            latency.append(evaluator.last_ms_per_frame)
-            evaluations.append({"epoch": epoch, "mean": mean, "train_loss": epoch_losses[-1], "episodes": eps})
-            tracker.log(epoch, {"eval/mean": mean})
-            timings["seconds_eval"] += time.time() - t_eval
-            if not last:
-                save_torch(partial, {"config": cfg.to_dict(), "epoch": epoch, "losses": epoch_losses,
-                                     "evaluations": evaluations, "agent": agent.trainable_state(),
-                                     "optimizer": optimizer.state_dict()})
-            t_train = time.time()
-
+        schedule = EvalSchedule(cfg, key, evaluator, tracker, checkpointer, agent, optimizer, video_episodes,
+                                resume.evaluations)
         label = f"train {cfg.task.name}/{cfg.method.name}/seed{cfg.seed}" if progress else ""
         try:
             losses = train(agent, data, optimizer, cfg.profile.epochs, batch_size, cfg.seed,
-                           steps_per_epoch=steps_per_epoch, start_epoch=start_epoch, losses=losses, after_epoch=after_epoch, progress=label)
+                           steps_per_epoch=steps_per_epoch, start_epoch=resume.epoch, losses=resume.losses,
+                           after_epoch=schedule, progress=label)
         finally:
             tracker.close()
-
-    save_torch(checkpoint_path(results_dir, cfg), {"config": cfg.to_dict(), "overrides": cfg.overrides(),
-                                                   "task": cfg.task.name, "method": cfg.method.name,
-                                                   "seed": cfg.seed, "profile": cfg.profile.name,
-                                                   "feature_shape": list(fshape), "action_dim": action_dim,
-                                                   "condition_extra": condition_extra,
-                                                   "agent": agent.trainable_state()})
-    best = max(evaluations, key=lambda e: e["mean"])
-    record.update(status="ok", best=best["mean"], best_epoch=best["epoch"], last=evaluations[-1]["mean"],
-                  evaluations=evaluations)
-    record["train"]["loss"] = losses
-    record["timings"] = {**data.timings, **{k: round(v, 2) for k, v in timings.items()},
-                         "seconds_total": round(time.time() - t_start, 2),
-                         # Encoder + condition + policy forward per frame during evaluation (batched over
-                         # the lockstep episodes; rendering and physics excluded).
-                         "ms_per_frame": round(sum(latency) / len(latency), 3) if latency else None}
-    if videos:
-        record["videos"] = videos
-    if partial.exists():
-        partial.unlink()
+    checkpointer.save_final(cfg, agent, fshape, action_dim, condition_extra)
+    _finish_record(record, schedule, losses, data.timings, t_start)
+    # Table F's "Time": one frame's representation at batch 1, in the profile's precision.
+    record["timings"]["ms_per_frame_batch1"] = round(
+        frame_latency_ms(encoder, condition, probe_input(cfg, demos), cfg.profile.precision), 3)
+    checkpointer.clear_partial()
     return record
 
 
@@ -228,7 +255,36 @@ def record_is_current(record: dict[str, Any], cfg: RunConfig) -> bool:
 
     if "config" not in record:
         return True
-    return record["config"] == json.loads(json.dumps(cfg.to_dict(), default=str))
+    now = json.loads(json.dumps(cfg.to_dict(), default=str))
+    then = record["config"]
+    if set(now) != set(then):
+        return False
+    sections = {"profile": cfg.profile, "encoder": cfg.encoder, "condition": cfg.condition, "method": cfg.method}
+    return all(_same_settings(now[k], then[k], sections.get(k)) for k in now)
+
+
+def _same_settings(now: Any, then: Any, config: Any) -> bool:
+    """Equal, except that a setting added to a config class since the record was made counts as equal when
+    it is at its declared default (new settings default to the old behaviour; any other value is not the
+    record's run)."""
+    import dataclasses
+    import json
+
+    if now == then or not (isinstance(now, dict) and isinstance(then, dict)) or not dataclasses.is_dataclass(config):
+        return now == then
+    if set(then) - set(now):
+        return False  # a setting the record has is gone: the code changed under it
+    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else
+                (f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+                for f in dataclasses.fields(config)}
+    for key in now:
+        if key in then:
+            if now[key] != then[key]:
+                return False
+        elif key not in defaults or defaults[key] is dataclasses.MISSING or \
+                now[key] != json.loads(json.dumps(defaults[key], default=str)):
+            return False
+    return True
 
 
 def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides: dict | None = None,
@@ -237,18 +293,19 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
     """Run one (task, method, seed, profile) and write its record; returns the record.
 
     An existing ok record is returned as it is unless ``force``.  Invalid names or settings raise
-    UserError before any work; a failure inside the run is recorded (status "failed") and returned.
+    UserError before any work; a failure inside the run is recorded (status "failed") and returned; an ok
+    record it replaces is kept beside it (``seed<k>.json.previous-ok-<time>``).
     """
     cfg = resolve_run(task, method, seed, profile, overrides)
-    path = run_record_path(results_dir, cfg)
+    key = RunKey.of(cfg, results_dir)
+    path = key.record
     existing = None if force else current_ok_record(path, cfg)
     if existing is not None:
         existing["_skipped"] = True
         return existing
-    if force:
-        partial = checkpoint_path(results_dir, cfg, partial=True)
-        if partial.exists():
-            partial.unlink()
+    check_writable_dir(results_dir, "--results-dir")
+    if force and key.partial.exists():
+        key.partial.unlink()
     try:
         with torch_threads(cfg.profile.torch_threads):
             record = execute(cfg, results_dir, progress=progress, video_episodes=video_episodes,
@@ -256,14 +313,9 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
     except KeyboardInterrupt:
         raise
     except Exception as e:  # noqa: BLE001 - any failure inside a run is recorded, the sweep goes on
-        record = _base_record(cfg)
-        record.update(status="failed", error={
-            "type": type(e).__name__,
-            "message": e.problem + (f" -- {e.fix}" if e.fix else "") if isinstance(e, UserError) else str(e),
-            "user_error": isinstance(e, UserError),
-            "traceback": traceback.format_exc(limit=20),
-        })
+        record = _failed_record(cfg, key, e)
+        if current_ok_record(path) is not None:  # never lose a good result to a failed redo
+            set_aside(path, "previous-ok", "was an ok record of this run; its redo failed, so it is kept aside")
     write_record(path, record)
     record["_path"] = str(path)
     return record
-

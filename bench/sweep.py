@@ -11,9 +11,7 @@ results_dir=..., force=...) -> record dict`` with ``status`` "ok" or "failed" (a
 """
 from __future__ import annotations
 
-import os
 import shutil
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +19,7 @@ from typing import Any, Callable, Literal, Sequence
 
 from bench.errors import UserError, unknown_name
 from bench.grids import Grid, resolve
+from bench.procs import available_cores, die_with_parent, set_threads as _set_threads, threads_per_job  # noqa: F401
 
 LAUNCHERS = ("local", "slurm", "ray")
 RunFn = Callable[..., dict]
@@ -200,29 +199,6 @@ def _has_ok_record(spec: RunSpec) -> bool:
 
 
 # --- one run, in whatever process runs it ----------------------------------------------------------------
-def _set_threads(threads: int) -> None:
-    """Cap CPU threads so jobs x threads <= cores: env vars for libraries not yet imported, torch if it is."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(threads)
-    die_with_parent()
-
-
-def die_with_parent() -> None:
-    """A killed sweep must not leave workers running (and writing records) behind it: on Linux, ask the
-    kernel to end this worker when its parent dies."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
 def execute(run_fn: RunFn | None, spec: RunSpec, threads: int = 0) -> Outcome:
     """Call the run function for ``spec``; never raises for a failing run (its error is the outcome's)."""
     if threads:
@@ -245,17 +221,6 @@ def execute(run_fn: RunFn | None, spec: RunSpec, threads: int = 0) -> Outcome:
         return Outcome(spec, "skipped" if rec.get("_skipped") else "done", "", seconds, rec.get("best"))
     err = rec.get("error") or {}
     return Outcome(spec, "failed", f"{err.get('type', 'Error')}: {err.get('message', 'no message')}", seconds)
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-def threads_per_job(jobs: int, cores: int | None = None) -> int:
-    return max(1, (cores or available_cores()) // max(1, jobs))
 
 
 # --- launchers -------------------------------------------------------------------------------------------

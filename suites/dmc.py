@@ -25,6 +25,9 @@ def _flatten(observation) -> np.ndarray:
 
 class DMCEnv(TaskEnv):
     def __init__(self, spec: "DMCTask"):
+        from suites.render import ensure_gl_backend
+
+        ensure_gl_backend()  # dm_control loads Mesa's GL on import: triton first, or a later import segfaults
         import mujoco
         from dm_control import suite
 

@@ -66,3 +66,62 @@ def test_sd_methods_share_the_cached_vae_latents(tmp_path):
         assert torch.allclose(outs[method], direct, atol=1e-5), method
     assert (cache.misses, cache.hits) == (1, 1)  # the VAE ran once for both methods
     assert not torch.allclose(outs["scr"], outs["text-simple"])  # the condition still matters
+
+
+def test_an_unreadable_entry_is_set_aside_reported_and_recomputed(tmp_path, capsys):
+    cache = DiskCache("t", root=tmp_path)
+    arr = cache.get_or_compute_array({"k": 1}, lambda: np.arange(1000, dtype=np.int64))
+    ten = cache.get_or_compute_tensor({"k": 2}, lambda: torch.arange(1000.0))
+    for key, suffix in (({"k": 1}, ".npy"), ({"k": 2}, ".pt")):
+        path = cache.path(key, suffix)
+        path.write_bytes(path.read_bytes()[:100])  # truncated (a full disk, a partial copy)
+    fresh = DiskCache("t", root=tmp_path)
+    assert np.array_equal(fresh.get_or_compute_array({"k": 1}, lambda: np.arange(1000, dtype=np.int64)), arr)
+    assert torch.equal(fresh.get_or_compute_tensor({"k": 2}, lambda: torch.arange(1000.0)), ten)
+    assert (fresh.misses, fresh.hits, len(fresh.healed)) == (2, 0, 2)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("unreadable cache entry" in line for line in err)
+    assert str(cache.path({"k": 1}, ".npy")) in err[0] and str(cache.path({"k": 2}, ".pt")) in err[1]
+    assert len(list(tmp_path.glob("t/*.corrupt-*"))) == 2  # kept for inspection, never read again
+    again = DiskCache("t", root=tmp_path)
+    again.get_or_compute_tensor({"k": 2}, lambda: torch.zeros(1))
+    assert (again.hits, again.misses) == (1, 0)  # healed for good
+
+
+def test_feature_keys_hold_the_frame_key():
+    """A changed orientation (or camera, MuJoCo version, ...) re-renders frames, so it must also change
+    the features computed from them."""
+    import dataclasses
+
+    from bench.build import resolve_run
+    from bench.data import frames_set_key
+    from suites.demos import load_demos
+
+    cfg = resolve_run("hammer", "scr", 0, "tiny")
+    demos = load_demos("hammer", 2)
+    flipped = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, orientation="flipud"))
+    other_camera = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, camera="topview"))
+    keys = [frames_set_key(c, demos) for c in (cfg, flipped, other_camera)]
+    assert keys[0] != keys[1] and keys[0] != keys[2]
+    assert frames_set_key(resolve_run("hammer", "scr", 1, "tiny"), demos) == keys[0]  # not the run seed
+
+
+def test_vae_latents_are_keyed_on_what_the_vae_sees():
+    """Timestep and layer ablations (and conditions) share the SD latents of a frame; the VAE's input
+    size does not."""
+    from bench.build import build_encoder, resolve_run
+    from bench.data import encoder_key, prepare_key
+    from bench.io import stable_hash
+
+    probe = torch.zeros(1, 64, 64, 3, dtype=torch.uint8)
+    # Built twice (a layer ablation could build another U-Net); other settings do not change the modules.
+    built = {m: build_encoder(resolve_run("hammer", m, 0, "tiny")) for m in ("scr", "orca-down1")}
+
+    def key(method, overrides=None):
+        cfg = resolve_run("hammer", method, 0, "tiny", overrides)
+        return stable_hash(prepare_key(cfg, encoder_key(cfg, built.get(method, built["scr"]), probe)))
+
+    shared = {key(m) for m in ("scr", "orca", "orca-t100", "orca-down1")}
+    assert len(shared) == 1
+    assert key("scr", {"encoder.image_size": 32}) not in shared
+    assert key("scr", {"encoder.noise": "per-frame"}) in shared  # the noise comes after the VAE

@@ -76,3 +76,42 @@ def test_logging_is_off_by_default_and_checked_before_any_work():
     if importlib.util.find_spec("wandb") is None:
         with pytest.raises(UserError, match="wandb is not installed"):
             resolve_run("hammer", "scr", 0, "tiny", {"logging.wandb": "true"})
+
+
+def test_every_profile_passes_its_own_validation():
+    from bench.registry import TASKS
+
+    suites = {t.suite for t in TASKS}
+    for p in PROFILES.values():
+        assert p.validate(suites) is p
+
+
+@pytest.mark.parametrize("key,value", [
+    ("epochs", 0), ("epochs", -1), ("eval_every", 0), ("batch_size", 0), ("batch_size", 1), ("history", 0),
+    ("lr", 0.0), ("lr", -1e-3), ("lr", float("nan")), ("image_size", 0), ("image_size", -64), ("eval_workers", 0),
+    ("eval_batch", 0), ("compression_channels", 0), ("upstream_batch_size", 1), ("torch_threads", -1), ("seeds", ()),
+    ("demos", {"metaworld": 0}), ("eval_episodes", {"dmc": 0}), ("eval_horizon", {"dmc": -5}),
+    ("demos", {"metaworld": "five"}),
+])
+def test_out_of_range_profile_values_are_refused_at_resolve_time(key, value):
+    import dataclasses
+
+    bad = dataclasses.replace(get_profile("tiny"), **{key: value})
+    with pytest.raises(UserError, match=f"profile.{key}"):
+        resolve_run("hammer", "state-oracle", 0, bad)
+
+
+def test_per_suite_keys_must_name_a_suite():
+    with pytest.raises(UserError, match="unknown suite 'metawrold' in profile.demos"):
+        resolve_run("hammer", "state-oracle", 0, "tiny", {"profile.demos": '{"metawrold": 2, "metaworld": 2}'})
+
+
+def test_a_config_folder_or_unreadable_file_is_one_user_error(tmp_path):
+    from bench.config import load_config_file
+
+    with pytest.raises(UserError, match="is a folder"):
+        load_config_file(tmp_path)
+    binary = tmp_path / "c.yaml"
+    binary.write_bytes(b"\xff\xfe\x00 not text")
+    with pytest.raises(UserError, match="config file"):
+        load_config_file(binary)

@@ -55,3 +55,39 @@ def test_failed_write_leaves_no_record(tmp_path):
     with pytest.raises(UserError):
         write_record(path, make_record(best=None))
     assert not path.exists()
+
+
+def test_profile_records_collapse_copies_refuse_conflicts_and_skip_unreadable(tmp_path, capsys):
+    from bench.records import profile_records
+
+    path = record_path(tmp_path, "tiny-1a2b3c4d", "metaworld", "hammer", "scr", 0)
+    write_record(path, make_record(profile="tiny-1a2b3c4d"))
+    write_record(record_path(tmp_path, "tiny-1a2b3c4d", "metaworld", "hammer", "scr", 1),
+                 make_record(profile="tiny-1a2b3c4d", seed=1))
+    # A stray byte-identical copy (a backup beside the record) is one record, not a fourth seed.
+    (path.parent / "seed0 (copy).json").write_text(path.read_text())
+    # A truncated record of another run: reported in one line and skipped, the others are still read.
+    broken = record_path(tmp_path, "tiny-1a2b3c4d", "metaworld", "assembly", "scr", 0)
+    broken.parent.mkdir(parents=True)
+    broken.write_text('{"schema": 1, "status": "o')
+    recs = profile_records(tmp_path, "tiny-1a2b3c4d")
+    assert sorted((r["task"], r["seed"]) for r in recs) == [("hammer", 0), ("hammer", 1)]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(broken) in err[0] and "skipping an unreadable record" in err[0]
+    assert profile_records(tmp_path, "tiny") == []  # other labels are other runs
+    # A different record claiming the same run: refused, naming both files.
+    (path.parent / "seed0-other.json").write_text(json.dumps(make_record(profile="tiny-1a2b3c4d", best=10.0)))
+    with pytest.raises(UserError) as e:
+        profile_records(tmp_path, "tiny-1a2b3c4d")
+    assert str(path) in e.value.problem and "seed0-other.json" in e.value.problem
+
+
+def test_profile_labels_with_records_are_known(tmp_path):
+    from bench.records import check_profile_label
+
+    write_record(record_path(tmp_path, "tiny-1a2b3c4d", "metaworld", "hammer", "scr", 0),
+                 make_record(profile="tiny-1a2b3c4d"))
+    assert check_profile_label(tmp_path, "tiny") == "tiny"
+    assert check_profile_label(tmp_path, "tiny-1a2b3c4d") == "tiny-1a2b3c4d"
+    with pytest.raises(UserError, match="did you mean 'tiny-1a2b3c4d'"):
+        check_profile_label(tmp_path, "tiny-1a2b3c4e")

@@ -1,6 +1,6 @@
 """bench demos: generate, verify or import expert demonstrations.
 
-  bench demos [--suite dmc|metaworld|adroit|all] [--task T] [--count N] [--force] [--workers W]
+  bench demos [--suite dmc|metaworld|adroit|libero|all] [--task T] [--count N] [--force] [--workers W]
   bench demos --verify [--suite S] [--task T] [--episodes K]
   bench demos import FILE --task TASK
 
@@ -17,9 +17,11 @@ import time
 
 from bench.errors import UserError, unknown_name
 
-SUITES = ("dmc", "metaworld", "adroit")
+SUITES = ("dmc", "metaworld", "adroit", "libero")
 #: Demonstrations generated per task by default (the paper trains on DMC 5, MetaWorld 5, Adroit 2).
-DEFAULT_COUNT = {"dmc": 7, "metaworld": 8, "adroit": 4}
+#: LIBERO ships 50 human demos per task (not downloadable here); its scripted experts (suites/libero.py) take
+#: ~20 s an episode (600 steps).
+DEFAULT_COUNT = {"dmc": 7, "metaworld": 8, "adroit": 4, "libero": 10}
 
 
 def add_parser(sub):
@@ -170,18 +172,28 @@ def _verify(specs, args, explicit: bool) -> int:
     from suites.demos import DemoSet, demo_path, verify_demos
 
     bad = 0
+    unreadable: list[UserError] = []
     for spec in specs:
         path = demo_path(spec.name)
         if not path.exists():
             print(f"{spec.name:22s} no demos")
             bad += int(explicit)
             continue
-        demos = DemoSet.load(path, verify=False)
+        try:
+            demos = DemoSet.load(path, verify=False)
+        except UserError as e:  # reported with the others; the remaining tasks are still verified
+            print(f"{spec.name:22s} FAIL unreadable")
+            unreadable.append(e)
+            continue
         r = verify_demos(spec, demos, episodes=args.episodes)
         ok = r["ok"] and r["checksum_ok"]
         bad += int(not ok)
         print(f"{spec.name:22s} {'ok  ' if ok else 'FAIL'} episodes {len(demos.episodes)} "
               f"max state error {r['max_state_error']:.2e} checksum {'ok' if r['checksum_ok'] else 'MISMATCH'}")
+    if unreadable:
+        e = unreadable[0]
+        more = f" (and {len(unreadable) - 1} more unreadable file(s))" if len(unreadable) > 1 else ""
+        raise UserError(e.problem + more, e.fix)
     return 1 if bad else 0
 
 

@@ -1,0 +1,272 @@
+"""Fault injection on the real runner: one run identity end to end, storage that heals (truncated cache
+entries, corrupt or foreign resume points, a failed redo), bad values found before any work, and a real
+SIGKILL in the middle of a run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import bench.train
+from bench import sweep as sw
+from bench.cli import main
+from bench.grids import Grid, Group, Row
+from bench.records import read_record
+from bench.runkey import RunKey
+from bench.runner import run_one
+
+REPO = Path(__file__).resolve().parents[1]
+# Two epochs, one evaluation of one short episode, one demo, no pixels: a real run in ~2 s.
+FAST = {"profile.epochs": 2, "profile.eval_every": 1, "profile.eval_episodes": {"dmc": 1},
+        "profile.demos": {"dmc": 1}, "profile.eval_horizon": {"dmc": 20}, "profile.steps_per_epoch": 2}
+TASK = "walker-stand"  # a DMC score is never 0 by chance, so equal numbers mean the same run
+GRID = Grid(name="test-reliability", paper_table="-", paper_label="-", caption="reliability grid",
+            rows=(Row("state-oracle", "State"),),
+            groups=(Group("dmc", "DMC", (TASK,), ("Stand",)),))
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    root = tmp_path / "cache"
+    monkeypatch.setenv("ORCA_CACHE", str(root))
+    return root
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+
+
+# --- one run identity -----------------------------------------------------------------------------------
+def test_real_runner_sweep_with_set_skips_the_second_time_and_the_table_shows_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in sys.path if p))  # for the spawned worker
+    first = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, overrides=FAST, log=lambda _: None)
+    assert first.ok and [o.status for o in first.outcomes] == ["done", "done"], first.format()
+    key = RunKey.resolve(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+    assert key.label.startswith("tiny-") and key.record.exists() and key.checkpoint.exists()
+    assert read_record(key.record)["profile"] == key.label
+
+    lines: list[str] = []
+    dry = sw.sweep([GRID], "local", seeds=(0, 1), results_dir=tmp_path, overrides=FAST, log=lines.append, dry_run=True)
+    assert "0 would run, 2 skipped" in dry.format()
+    assert lines == [f"skip {TASK}/state-oracle/seed0 (ok record exists)",
+                     f"skip {TASK}/state-oracle/seed1 (ok record exists)"]
+    second = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, overrides=FAST, log=lambda _: None)
+    assert [o.status for o in second.outcomes] == ["skipped", "skipped"]
+    # The same settings written differently (a string, a value equal to the default) are the same run.
+    same = sw.plan([GRID], "tiny", (0,), tmp_path, overrides={**FAST, "profile.epochs": "2", "profile.lr": 1e-3})
+    assert not same.runs and len(same.skipped) == 1
+
+    from bench.tables import build_table
+
+    table = build_table(GRID, tmp_path, key.label)
+    assert table.n_records == 2
+    assert main(["table", "table1", "--profile", key.label, "--results-dir", str(tmp_path), "--quiet"]) == 0
+    assert main(["table", "table1", "--profile", "tiny-00000000", "--results-dir", str(tmp_path)]) == 2
+    assert "unknown profile 'tiny-00000000'" in capsys.readouterr().err
+
+    # bench eval finds the checkpoint through the record's run key and reproduces its last evaluation.
+    capsys.readouterr()
+    assert main(["eval", "--run", str(key.record)]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    last = read_record(key.record)["evaluations"][-1]
+    assert out["profile"] == key.label and out["mean"] == last["mean"] > 0
+
+
+# --- self-healing storage -------------------------------------------------------------------------------
+def test_a_truncated_feature_cache_entry_is_set_aside_and_recomputed(tmp_path, cache, capsys):
+    first = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+    assert first["status"] == "ok"
+    entries = list((cache / "features").glob("*.pt"))
+    assert len(entries) == 1
+    entry = entries[0]
+    whole = entry.stat().st_size
+    entry.write_bytes(entry.read_bytes()[: whole // 2])  # a truncated copy, a full disk
+    capsys.readouterr()
+    again = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path / "again")
+    assert again["status"] == "ok", again.get("error")
+    assert again["timings"]["feature_cache_healed"] == 1 and again["timings"]["feature_cache_misses"] == 1
+    assert again["evaluations"] == first["evaluations"]
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and str(entry) in err[0] and "unreadable cache entry" in err[0]
+    aside = list((cache / "features").glob("*.pt.corrupt-*"))
+    assert len(aside) == 1 and aside[0].stat().st_size == whole // 2  # kept as it was, for inspection
+    assert entry.stat().st_size == whole  # recomputed in full
+
+
+def _killed_at_epoch(monkeypatch, epoch: int):
+    real = bench.train.train_epoch
+
+    def killed(agent, data, opt, bs, seed, e, steps=0):
+        if e == epoch:
+            raise KeyboardInterrupt
+        return real(agent, data, opt, bs, seed, e, steps)
+
+    monkeypatch.setattr(bench.train, "train_epoch", killed)
+    return real
+
+
+@pytest.mark.parametrize("damage,reason", [("truncate", "corrupt"), ("other-config", "stale")])
+def test_a_bad_resume_point_is_set_aside_and_the_run_starts_over(tmp_path, cache, monkeypatch, capsys, damage, reason):
+    from bench.io import load_torch, save_torch
+
+    settings = {**FAST, "profile.epochs": 3}
+    reference = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path / "reference")
+    real = _killed_at_epoch(monkeypatch, 2)
+    with pytest.raises(KeyboardInterrupt):
+        run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path)
+    monkeypatch.setattr(bench.train, "train_epoch", real)
+    partial = RunKey.resolve(TASK, "state-oracle", 0, "tiny", settings, tmp_path).partial
+    assert partial.exists()
+    if damage == "truncate":
+        partial.write_bytes(partial.read_bytes()[:100])
+    else:  # written under settings that differ (a profile default changed since)
+        ck = load_torch(partial)
+        ck["config"]["profile"]["lr"] = 0.5
+        save_torch(partial, ck)
+    capsys.readouterr()
+    rec = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path)
+    assert rec["status"] == "ok" and "resumed_from_epoch" not in rec
+    assert rec["evaluations"] == reference["evaluations"]
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and str(partial) in err[0] and "starting from epoch 0" in err[0]
+    assert len(list(partial.parent.glob(f"{partial.name}.{reason}-*"))) == 1 and not partial.exists()
+
+
+def test_a_failed_force_redo_keeps_the_good_record_beside_it(tmp_path, cache, monkeypatch, capsys):
+    good = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+
+    def crash(*a, **k):
+        raise RuntimeError("simulated crash in the redo")
+
+    monkeypatch.setattr(bench.train, "train_epoch", crash)
+    redo = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path, force=True)
+    assert redo["status"] == "failed"
+    path = Path(good["_path"])
+    assert read_record(path)["status"] == "failed"
+    kept = list(path.parent.glob("seed0.json.previous-ok-*"))
+    assert len(kept) == 1 and json.loads(kept[0].read_text())["best"] == good["best"]
+    assert "previous-ok" in capsys.readouterr().err
+    from bench.records import profile_records
+
+    assert [r["status"] for r in profile_records(tmp_path, good["profile"])] == ["failed"]  # not a second record
+
+
+def test_a_real_sigkill_mid_run_resumes_to_the_same_record(tmp_path, cache):
+    import random
+
+    # Long enough evaluations (~0.3 s each) that the kill lands between two of them, at a random point.
+    settings = {**FAST, "profile.epochs": 8, "profile.eval_horizon": {"dmc": 300}}
+    sets = [a for k, v in settings.items() for a in ("--set", f"{k}={json.dumps(v) if isinstance(v, dict) else v}")]
+    cmd = [sys.executable, "-m", "bench.cli", "run", "--task", TASK, "--method", "state-oracle", "--seeds", "0",
+           "--results-dir", str(tmp_path), "--quiet", *sets]
+    key = RunKey.resolve(TASK, "state-oracle", 0, "tiny", settings, tmp_path)
+    proc = subprocess.Popen(cmd, env=_env(), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not key.partial.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(random.uniform(0.0, 0.3))
+    assert proc.poll() is None, "the run ended before it could be killed: " + proc.stderr.read().decode()[-500:]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not key.record.exists(), "a killed run leaves no record"
+    resumed = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path)
+    assert resumed["status"] == "ok" and resumed.get("resumed_from_epoch", 0) >= 1
+    fresh = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path / "fresh")
+    assert resumed["evaluations"] == fresh["evaluations"] and resumed["train"]["loss"] == fresh["train"]["loss"]
+    assert not key.partial.exists()
+
+
+# --- bad values and files are found before any work -----------------------------------------------------
+@pytest.mark.parametrize("setting,expect", [
+    ("profile.eval_every=0", "profile.eval_every"), ("profile.epochs=0", "profile.epochs"),
+    ("profile.epochs=-1", "profile.epochs"), ("profile.batch_size=0", "profile.batch_size"),
+    ('profile.demos={"metaworld": 0}', "profile.demos['metaworld']"),
+    ('profile.eval_episodes={"metaworld": 0}', "profile.eval_episodes['metaworld']"),
+    ("profile.history=0", "profile.history"), ("profile.lr=-0.001", "profile.lr"),
+    ("profile.image_size=-64", "profile.image_size"), ('profile.demos={"metawrold": 2}', "unknown suite 'metawrold'"),
+])
+def test_bad_profile_values_fail_in_one_line_before_any_work(tmp_path, capsys, setting, expect):
+    rc = main(["run", "--task", "drawer-open", "--method", "state-oracle", "--seeds", "0", "--results-dir",
+               str(tmp_path), "--set", setting])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and expect in err[0] and err[1].startswith("  fix:") and len(err) == 2
+    assert not list(tmp_path.rglob("*.json")), "nothing was run, not even a failed record"
+
+
+def test_an_unwritable_results_dir_fails_before_the_run(tmp_path, cache, monkeypatch):
+    from bench.errors import UserError
+    import bench.runner
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(bench.runner, "execute", lambda *a, **k: pytest.fail("the run started"))
+    with pytest.raises(UserError, match="--results-dir .* is not writable"):
+        run_one(TASK, "state-oracle", 0, "tiny", FAST, blocker / "results")
+    with pytest.raises(UserError, match="is not writable"):
+        sw.sweep([GRID], "local", seeds=(0,), results_dir=blocker / "results", overrides=FAST, log=lambda _: None)
+
+
+def test_bad_files_and_flags_give_one_line(tmp_path, capsys, monkeypatch):
+    cases = [
+        (["run", "--task", "drawer-open", "--method", "state-oracle", "--config", str(tmp_path)], "is a folder"),
+        (["eval", "--run", str(tmp_path / "nothing.json")], "no run at"),
+        (["eval", "--run", str(tmp_path / "seed0.pt"), "--episodes", "-1"], "bad --episodes -1"),
+    ]
+    truncated = tmp_path / "seed0.pt"
+    truncated.write_bytes(b"PK\x03\x04 not a whole checkpoint")
+    cases.append((["eval", "--run", str(truncated)], f"cannot read checkpoint '{truncated}'"))
+    record_dir = tmp_path / "results" / "runs" / "tiny" / "metaworld" / "hammer" / "scr"
+    record_dir.mkdir(parents=True)
+    (record_dir / "seed0.json").write_text('{"schema": 1, "sta')
+    cases.append((["eval", "--run", str(record_dir / "seed0.json")], "cannot read record"))
+    for argv, expect in cases:
+        rc = main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and expect in err[0] and len(err) == 2, (argv, err)
+
+
+def test_demos_verify_reports_a_truncated_file_in_one_line(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from suites.demos import demo_path
+
+    src = demo_path("drawer-open")
+    assert src.exists(), "the committed demonstrations must be there"
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path))
+    for suffix in (".npz", ".json"):
+        shutil.copy(src.with_suffix(suffix), tmp_path / f"drawer-open{suffix}")
+    data = (tmp_path / "drawer-open.npz").read_bytes()
+    (tmp_path / "drawer-open.npz").write_bytes(data[: len(data) // 3])
+    rc = main(["demos", "--verify", "--task", "drawer-open", "--episodes", "1"])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 2 and "cannot read demonstrations" in err[0] and "drawer-open.npz" in err[0] and len(err) == 2
+    assert "FAIL unreadable" in captured.out
+
+
+def test_a_setting_added_since_a_record_is_current_only_at_its_default():
+    """Adding a Profile field (default = the old behaviour) must not make every committed record stale;
+    a record is still refused when the new setting is not at its default, or a setting it has is gone."""
+    import dataclasses
+
+    from bench.build import resolve_run
+    from bench.runner import record_is_current
+
+    cfg = resolve_run(TASK, "state-oracle", 0, "tiny")
+    made_before = {"config": json.loads(json.dumps(cfg.to_dict(), default=str))}
+    del made_before["config"]["profile"]["eval_batch"]  # as if eval_batch (default 5) did not exist yet
+    assert record_is_current(made_before, cfg)
+    changed = dataclasses.replace(cfg, profile=dataclasses.replace(cfg.profile, eval_batch=2))
+    assert not record_is_current(made_before, changed)
+    tiny_only = {"config": json.loads(json.dumps(cfg.to_dict(), default=str))}
+    del tiny_only["config"]["profile"]["epochs"]  # tiny's 10 is not the field's default (100)
+    assert not record_is_current(tiny_only, cfg)
+    gone = {"config": json.loads(json.dumps(cfg.to_dict(), default=str))}
+    gone["config"]["profile"]["a_removed_setting"] = 1
+    assert not record_is_current(gone, cfg)
