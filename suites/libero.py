@@ -35,7 +35,7 @@ import numpy as np
 
 from bench.errors import UserError
 from bench.registry import TASKS
-from suites.base import Obs, StepInfo, TaskEnv, TaskSpec
+from suites.base import Expert, Obs, StepInfo, TaskEnv, TaskSpec
 from suites.render import CameraFrames, physics_state, set_physics_state
 
 #: First evaluation seed of every profile (bench.profiles.Profile.eval_seed; a test checks they agree).
@@ -243,6 +243,171 @@ class LiberoEnv(TaskEnv):
             self._wrapper = None
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Scripted experts: waypoints for the OSC_POSE controller, planned at reset from the exact object poses.
+# A phase moves the gripper's grip site to a target (proportional control on the position delta, the
+# start orientation turned by a yaw about the world z axis) with the fingers open (-1) or closed (+1), and
+# ends when the target is reached within ``tol`` or after ``steps`` control steps.  After the last phase
+# the arm holds still with the fingers open.
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    target: object  # callable(env) -> (3,) world position of the grip site
+    gripper: float
+    tol: float | None
+    steps: int
+    yaw: float = 0.0
+
+
+def _body_pos(env, name: str) -> np.ndarray:
+    raw = env.raw
+    obj = raw.objects_dict.get(name) or raw.fixtures_dict[name]
+    return raw.sim.data.body_xpos[raw.sim.model.body_name2id(obj.root_body)].copy()
+
+
+def _site_pos(env, name: str) -> np.ndarray:
+    return env.raw.sim.data.get_site_xpos(name).copy()
+
+
+def _wrap_half_turn(a: float) -> float:
+    """To [-pi/2, pi/2): a parallel-jaw grasp looks the same after half a turn."""
+    return float((a + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def _closing_angle(env) -> float:
+    """World yaw of the fingers' closing axis."""
+    import mujoco
+
+    j = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, "gripper0_finger_joint1")
+    ax = env.data.xaxis[j]
+    return float(np.arctan2(ax[1], ax[0]))
+
+
+def _pick_place(obj: str, dest: str, grasp_dz: float, place_dz: float, carry: float, yaw: float = 0.0,
+                place_yaw: float | None = None, lift: float = 0.15) -> list[Phase]:
+    """Above the object, down, close, up to the carry height, over the destination site, down, open, up."""
+    place_yaw = yaw if place_yaw is None else place_yaw
+
+    def over(env):
+        p = _site_pos(env, dest)
+        p[2] += carry
+        return p
+
+    def lifted(env):
+        p = _body_pos(env, obj)
+        p[2] = _site_pos(env, dest)[2] + carry
+        return p
+
+    return [
+        Phase(f"above {obj}", lambda env: _body_pos(env, obj) + [0, 0, lift], -1, 0.02, 80, yaw),
+        Phase("down", lambda env: _body_pos(env, obj) + [0, 0, grasp_dz], -1, 0.01, 60, yaw),
+        Phase("grasp", lambda env: _body_pos(env, obj) + [0, 0, grasp_dz], 1, None, 15, yaw),
+        Phase("lift", lifted, 1, 0.02, 60, yaw),
+        Phase(f"over {dest}", over, 1, 0.02, 100, place_yaw),
+        Phase("lower", lambda env: _site_pos(env, dest) + [0, 0, place_dz], 1, 0.015, 60, place_yaw),
+        Phase("release", lambda env: _site_pos(env, dest) + [0, 0, place_dz], -1, None, 10, place_yaw),
+        Phase("retreat", over, -1, 0.03, 40, place_yaw),
+    ]
+
+
+def _plan_kitchen_3(env, s: dict) -> list[Phase]:
+    """Grip the stove knob's fin, turn it about its hinge (the grip follows the arc), let go; then the moka
+    pot from above, fingers across its body (a quarter turn: its handle sticks out along y), onto the burner."""
+    import mujoco
+
+    m, d = env.model, env.data
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "flat_stove_1_button")
+    axis = d.xpos[b].copy()
+    fin = axis + d.xmat[b].reshape(3, 3) @ np.asarray(s["knob_fin"], np.float64)
+    fin[2] = axis[2] + s["knob_grip_dz"]
+
+    def on_arc(theta):
+        c, si = np.cos(theta), np.sin(theta)
+        r = fin - axis
+        p = axis + np.array([c * r[0] - si * r[1], si * r[0] + c * r[1], r[2]])
+        return lambda env: p
+
+    turn, n = s["knob_turn"], s["knob_turn_steps"]
+    plan = [Phase("above knob", lambda env: fin + [0, 0, 0.08], -1, 0.015, 80),
+            Phase("down to knob", lambda env: fin, -1, 0.008, 60),
+            Phase("grip knob", lambda env: fin, 1, None, 12)]
+    plan += [Phase(f"turn {k}/{n}", on_arc(turn * k / n), 1, None, 6, turn * k / n) for k in range(1, n + 1)]
+    plan += [Phase("let go", on_arc(turn), -1, None, 8, turn),
+             Phase("up", lambda env: on_arc(turn)(env) + [0, 0, 0.10], -1, 0.02, 40, turn)]
+    return plan + _pick_place("moka_pot_1", "flat_stove_1_cook_region", grasp_dz=0.04, place_dz=0.11, carry=0.25,
+                              yaw=_wrap_half_turn(np.pi / 2))
+
+
+def _plan_living_1(env, s: dict) -> list[Phase]:
+    return (_pick_place("alphabet_soup_1", "basket_1_contain_region", grasp_dz=0.0, place_dz=0.10, carry=0.20)
+            + _pick_place("cream_cheese_1", "basket_1_contain_region", grasp_dz=0.0, place_dz=0.10, carry=0.20))
+
+
+def _plan_study_1(env, s: dict) -> list[Phase]:
+    """The standing book gripped near its top across its thickness, turned in the air so its thickness
+    runs along x (the back compartment is narrow along x), lowered in."""
+    import mujoco
+
+    g = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, "black_book_1_g1")  # its collision box
+    thin = env.data.geom_xmat[g].reshape(3, 3)[:, 0]
+    c0 = _closing_angle(env)
+    grasp_yaw = _wrap_half_turn(np.arctan2(thin[1], thin[0]) - c0)
+    place_yaw = _wrap_half_turn(-c0)
+    if abs(place_yaw - grasp_yaw) > np.pi / 2:  # the nearer of the two equivalent wrist angles
+        place_yaw += np.pi if place_yaw < grasp_yaw else -np.pi
+    return _pick_place("black_book_1", "desk_caddy_1_back_contain_region", grasp_dz=0.10, place_dz=0.10,
+                       carry=0.22, yaw=grasp_yaw, place_yaw=place_yaw)
+
+
+_PLANS = {"kitchen-3": _plan_kitchen_3, "living-1": _plan_living_1, "study-1": _plan_study_1}
+
+
+class WaypointExpert(Expert):
+    def __init__(self, env: LiberoEnv, settings: dict):
+        self.env, self._settings = env, dict(settings)
+        self.gain, self.rot_gain = float(settings["gain"]), float(settings["rot_gain"])
+        self._plan: list[Phase] = []
+
+    def _pose(self):
+        from scipy.spatial.transform import Rotation
+
+        o = self.env.raw._get_observations()
+        return np.asarray(o["robot0_eef_pos"]), Rotation.from_quat(o["robot0_eef_quat"])  # quat: x, y, z, w
+
+    def reset(self, obs: Obs) -> None:
+        self._plan = _PLANS[self._settings["plan"]](self.env, self._settings)
+        self._phase, self._t = 0, 0
+        self._start_orientation = self._pose()[1]
+
+    def phase(self) -> str:
+        return self._plan[self._phase].name if self._phase < len(self._plan) else "done"
+
+    def act(self, obs: Obs) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        a = np.zeros(self.env.action_dim, np.float32)
+        if self._phase >= len(self._plan):
+            a[-1] = -1.0
+            return a
+        p = self._plan[self._phase]
+        pos, rot = self._pose()
+        err = p.target(self.env) - pos
+        want = Rotation.from_euler("z", p.yaw) * self._start_orientation
+        # OSC_POSE deltas: 1.0 = 5 cm and 0.5 rad (robosuite's osc_pose.json output_max), world frame.
+        a[:3] = np.clip(err * self.gain, -1.0, 1.0)
+        a[3:6] = np.clip((want * rot.inv()).as_rotvec() * self.rot_gain, -1.0, 1.0)
+        a[-1] = p.gripper
+        self._t += 1
+        if (p.tol is not None and np.linalg.norm(err) < p.tol) or self._t >= p.steps:
+            self._phase, self._t = self._phase + 1, 0
+        return a
+
+    def settings(self):
+        return {"kind": "libero-waypoints", **self._settings}
+
+
 @dataclass(frozen=True)
 class LiberoTask(TaskSpec):
     suite: ClassVar[str] = "libero"
@@ -254,10 +419,18 @@ class LiberoTask(TaskSpec):
     def make_env(self) -> LiberoEnv:
         return LiberoEnv(self)
 
+    def make_expert(self, env: TaskEnv) -> Expert:
+        return WaypointExpert(env, self.expert)
 
-def _task(name: str, problem: str, instruction: str) -> LiberoTask:
+
+#: Action = 12 x the position error in metres (saturating at 8.3 cm; one unit asks the controller for 5 cm)
+#: and 4 x the orientation error's rotation vector in radians (one unit: 0.5 rad).
+_EXPERT = {"kind": "libero-waypoints", "gain": 12.0, "rot_gain": 4.0}
+
+
+def _task(name: str, problem: str, instruction: str, expert: dict) -> LiberoTask:
     return TASKS.register(LiberoTask(
-        name=name, problem=problem, horizon=600, camera="agentview", orientation="none",
+        name=name, problem=problem, horizon=600, camera="agentview", orientation="none", expert={**_EXPERT, **expert},
         # joint angles (7) and gripper fingers (2): LIBERO's proprioceptive policy inputs.
         proprio_dim=9,
         # LIBERO: an episode succeeds when the goal holds at any step (its evaluation stops there).
@@ -269,8 +442,11 @@ def _task(name: str, problem: str, instruction: str) -> LiberoTask:
 
 
 _task("libero-kitchen-3", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
-      "turn on the stove and put the moka pot on it")
+      "turn on the stove and put the moka pot on it",
+      # The knob's grip fin sits 1.7 cm off the hinge (knob frame); the burner lights from 0.5 rad.
+      {"plan": "kitchen-3", "knob_fin": (0.0014, 0.0174, 0.0), "knob_grip_dz": 0.03, "knob_turn": 1.0,
+       "knob_turn_steps": 8})
 _task("libero-living-1", "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket",
-      "put both the alphabet soup and the cream cheese box in the basket")
+      "put both the alphabet soup and the cream cheese box in the basket", {"plan": "living-1"})
 _task("libero-study-1", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy",
-      "pick up the book and place it in the back compartment of the caddy")
+      "pick up the book and place it in the back compartment of the caddy", {"plan": "study-1"})

@@ -223,3 +223,40 @@ def test_libero_never_prompts_and_missing_install_is_a_user_error(tmp_path):
     out = subprocess.run([sys.executable, "-c", blocked], capture_output=True, text=True, timeout=120, cwd=ROOT,
                          env=env)
     assert out.returncode == 0 and "make libero" in out.stdout, out.stderr[-2000:]
+
+
+def test_expert_plans_from_the_scene(kitchen):
+    env = kitchen
+    expert = TASKS.get("libero-kitchen-3").make_expert(env)
+    obs = env.reset(3)
+    expert.reset(obs)
+    assert expert.phase() == "above knob"
+    first = expert._plan[0].target(env)
+    knob = env.data.xpos[env.model.body("flat_stove_1_button").id]
+    assert np.linalg.norm(first[:2] - knob[:2]) < 0.03 and first[2] > knob[2] + 0.05
+    a = expert.act(obs)
+    assert a.shape == (env.action_dim,) and np.all(np.abs(a) <= 1.0) and a[-1] == -1.0
+    # The arm is moved toward the target: the position action points along the error.
+    err = first - env.raw._get_observations()["robot0_eef_pos"]
+    assert float(np.dot(a[:3], err)) > 0
+    assert expert.settings()["kind"] == "libero-waypoints"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NAMES)
+def test_scripted_expert_solves_the_task(name):
+    """One demonstration start and one evaluation start each (the success rate over 20 starts is in the
+    suite's report; `bench demos --task NAME` records it per set)."""
+    spec = TASKS.get(name)
+    with spec.make_env() as env:
+        expert = spec.make_expert(env)
+        for seed in (0, lib.EVAL_SEED_BASE):
+            obs = env.reset(seed)
+            expert.reset(obs)
+            success = False
+            for _ in range(spec.horizon):
+                obs, _, info = env.step(expert.act(obs))
+                success |= info.success
+                if success or expert.phase() == "done":
+                    break
+            assert success, f"{name} seed {seed}: stopped in phase {expert.phase()!r}"
