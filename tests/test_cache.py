@@ -88,6 +88,34 @@ def test_an_unreadable_entry_is_set_aside_reported_and_recomputed(tmp_path, caps
     assert (again.hits, again.misses) == (1, 0)  # healed for good
 
 
+def _read_corrupt(root: str, marker_dir: str, barrier) -> list[int]:
+    cache = DiskCache("t", root=Path(root))
+    barrier.wait()
+
+    def compute():
+        (Path(marker_dir) / f"computed-{mp.current_process().pid}").touch()
+        time.sleep(0.3)
+        return np.full(4, 7, dtype=np.int64)
+
+    return cache.get_or_compute_array({"shared": True}, compute).tolist()
+
+
+def test_workers_that_meet_a_corrupt_entry_at_once_heal_it_once(tmp_path):
+    cache = DiskCache("t", root=tmp_path)
+    cache.get_or_compute_array({"shared": True}, lambda: np.full(4, 7, dtype=np.int64))
+    path = cache.path({"shared": True}, ".npy")
+    path.write_bytes(path.read_bytes()[:60])
+    ctx = mp.get_context("spawn")
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    with ctx.Manager() as manager:
+        barrier = manager.Barrier(2)
+        with ctx.Pool(2) as pool:
+            results = pool.starmap(_read_corrupt, [(str(tmp_path), str(markers), barrier)] * 2)
+    assert results == [[7, 7, 7, 7]] * 2
+    assert len(list(markers.iterdir())) == 1 and len(list(tmp_path.glob("t/*.corrupt-*"))) == 1
+
+
 def test_feature_keys_hold_the_frame_key():
     """A changed orientation (or camera, MuJoCo version, ...) re-renders frames, so it must also change
     the features computed from them."""
