@@ -129,17 +129,23 @@ def _build(name: str, size: str, device: str, dtype: torch.dtype):
 
 def run_perf(sizes=("tiny", "full"), encoders=DEFAULT_ENCODERS, device: str = "cpu", batch: int = 1,
              image_size: int = 256, warmup: int = 1, repeats: int = 3, dtype: str = "float32",
-             sd: bool = True, orca: bool = True, say: Callable[[str], None] = lambda s: None) -> PerfResult:
+             sd: bool = True, orca: bool = True, say: Callable[[str], None] = lambda s: None,
+             precision: str = "fp32") -> PerfResult:
+    """``dtype`` casts the weights (GPU half precision); ``precision`` runs autocast as a run's
+    ``profile.precision`` does (bench/precision.py), weights in float32."""
+    from bench.precision import autocast
+
     tdtype = getattr(torch, dtype)
     res = PerfResult(machine_info(device), {"batch": batch, "image_size": image_size, "warmup": warmup,
-                                            "repeats": repeats, "dtype": dtype, "weights": "random (full-size "
+                                            "repeats": repeats, "dtype": dtype, "precision": precision,
+                                            "weights": "random (full-size "
                                             "architectures) / tiny seeded", "mode": "inference_mode"})
     g = torch.Generator().manual_seed(0)
     frames = torch.randint(0, 256, (batch, image_size, image_size, 3), dtype=torch.uint8, generator=g).to(device)
 
     def add(size, name, fn, note=""):
         say(f"{size:4s} {name} ...")
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(precision, "cuda" if device.startswith("cuda") else "cpu"):
             s, fastest = time_call(fn, device, warmup, repeats)
         res.rows.append(PerfRow(size, name, 1000.0 * s / batch, repeats, note, 1000.0 * fastest / batch))
         say(f"{size:4s} {name}: {1000.0 * s / batch:.1f} ms/frame")
@@ -207,7 +213,8 @@ def render(res: PerfResult) -> str:
     where = m.get("gpu") or f"{m['cpu']} ({m['torch_threads']} torch threads of {m['cpu_count']} CPUs)"
     lines = [f"machine: {where}; torch {m['torch']}; device {m['device']}; load average at start "
              f"{m.get('load_average_1m')}",
-             f"settings: batch {res.settings['batch']}, {res.settings['image_size']} px frames, {res.settings['dtype']}, "
+             f"settings: batch {res.settings['batch']}, {res.settings['image_size']} px frames, {res.settings['dtype']} "
+             f"weights, {res.settings.get('precision', 'fp32')} compute, "
              f"median of {res.settings['repeats']} after {res.settings['warmup']} warm-up; weights: {res.settings['weights']}",
              "",
              f"{'row':16s} {'tiny ms':>10s} {'full ms':>10s} {'full min':>10s} {'paper ms':>9s}  what"]

@@ -11,6 +11,8 @@ def add_parser(sub):
                                                     "siglip,theia,sd-vae,cnn)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
     p.add_argument("--dtype", default="float32", choices=("float32", "float16", "bfloat16"))
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"),
+                   help="autocast as profile.precision runs it (bf16: AMX / AVX512-BF16 CPUs, GPUs)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--image-size", type=int, default=256)
     p.add_argument("--warmup", type=int, default=1)
@@ -36,10 +38,12 @@ def run(args) -> int:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"device {args.device!r} asked for but CUDA is not available", "use --device cpu")
     if args.device == "cpu" and args.dtype != "float32":
-        raise UserError(f"{args.dtype} on the CPU is not a meaningful latency", "use --dtype float32 on the CPU")
+        raise UserError(f"{args.dtype} weights on the CPU are not a meaningful latency",
+                        "use --dtype float32 on the CPU; --precision bf16 for bf16 autocast")
     encoders = tuple(e.strip() for e in args.encoders.split(",")) if args.encoders else DEFAULT_ENCODERS
     res = run_perf(sizes, encoders, args.device, args.batch, args.image_size, args.warmup, args.repeats, args.dtype,
-                   sd=not args.no_sd, orca=not args.no_orca, say=lambda s: print(s, file=sys.stderr, flush=True))
+                   sd=not args.no_sd, orca=not args.no_orca, say=lambda s: print(s, file=sys.stderr, flush=True),
+                   precision=args.precision)
     print(render(res))
     if args.json:
         write_json(args.json, res.to_dict())
