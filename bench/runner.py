@@ -304,6 +304,11 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
         existing["_skipped"] = True
         return existing
     check_writable_dir(results_dir, "--results-dir")
+    if path.exists():
+        try:
+            read_record(path)
+        except UserError:  # kept for inspection rather than silently overwritten by this run's record
+            set_aside(path, "corrupt", "is an unreadable record; redoing the run")
     if force and key.partial.exists():
         key.partial.unlink()
     try:

@@ -99,6 +99,17 @@ def test_a_truncated_feature_cache_entry_is_set_aside_and_recomputed(tmp_path, c
     assert entry.stat().st_size == whole  # recomputed in full
 
 
+def test_an_unreadable_record_is_set_aside_and_the_run_redone(tmp_path, cache, capsys):
+    good = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+    path = Path(good["_path"])
+    path.write_text(path.read_text()[:200])
+    capsys.readouterr()
+    again = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+    assert again["status"] == "ok" and not again.get("_skipped") and again["best"] == good["best"]
+    assert "unreadable record" in capsys.readouterr().err
+    assert [p.stat().st_size for p in path.parent.glob("seed0.json.corrupt-*")] == [200]
+
+
 def _killed_at_epoch(monkeypatch, epoch: int):
     real = bench.train.train_epoch
 
