@@ -281,3 +281,36 @@ def test_a_setting_added_since_a_record_is_current_only_at_its_default():
     gone = {"config": json.loads(json.dumps(cfg.to_dict(), default=str))}
     gone["config"]["profile"]["a_removed_setting"] = 1
     assert not record_is_current(gone, cfg)
+
+
+@pytest.mark.slow
+def test_a_sigkilled_sweep_leaves_no_worker_behind_and_its_rerun_finishes_the_grid(tmp_path, cache):
+    """SIGKILL the sweep's parent in the middle of its second run: the worker dies with it (no record
+    appears afterwards), and the rerun skips the finished run, resumes the killed one and matches an
+    uninterrupted sweep record for record."""
+    settings = {**FAST, "profile.epochs": 8, "profile.eval_horizon": {"dmc": 300}}
+    script = ("import sys; sys.path.insert(0, %r)\n"
+              "from bench import sweep as sw\nfrom test_reliability import GRID\n"
+              "sw.sweep([GRID], 'local', seeds=(0, 1, 2), jobs=1, results_dir=%r, overrides=%r, log=print)\n"
+              % (str(REPO / "tests"), str(tmp_path), settings))
+    proc = subprocess.Popen([sys.executable, "-c", script], env=_env(), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    keys = [RunKey.resolve(TASK, "state-oracle", s, "tiny", settings, tmp_path) for s in (0, 1, 2)]
+    deadline = time.time() + 120
+    while not keys[1].partial.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None and keys[0].record.exists() and not keys[1].record.exists()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(3)  # a worker left behind would finish seed 1 by now
+    assert not keys[1].record.exists() and not keys[2].record.exists()
+    rerun = sw.sweep([GRID], "local", seeds=(0, 1, 2), jobs=1, results_dir=tmp_path, overrides=settings,
+                     log=lambda _: None)
+    assert [o.status for o in rerun.outcomes] == ["skipped", "done", "done"]
+    assert read_record(keys[1].record).get("resumed_from_epoch", 0) >= 1
+    fresh = tmp_path / "fresh"
+    sw.sweep([GRID], "local", seeds=(0, 1, 2), jobs=1, results_dir=fresh, overrides=settings, log=lambda _: None)
+    for key in keys:
+        a, b = read_record(key.record), read_record(RunKey.resolve(TASK, "state-oracle", key.seed, "tiny", settings,
+                                                                    fresh).record)
+        assert a["evaluations"] == b["evaluations"] and a["train"]["loss"] == b["train"]["loss"]
