@@ -211,13 +211,16 @@ def build_sd3_modules(model_size: str, seed: int = 0, folder: Path | None = None
             t5_model = T5EncoderModel(T5Config(**(T5_TINY if tiny else T5_FULL))) if t5 else None
         tokenizers, labels = _tiny_tokenizers(t5_length)
     else:
-        vae = AutoencoderKL.from_pretrained(str(folder), subfolder="vae", torch_dtype=torch.float32)
-        transformer = SD3Transformer2DModel.from_pretrained(str(folder), subfolder="transformer",
-                                                            torch_dtype=torch.float32)
-        clip_l = CLIPTextModelWithProjection.from_pretrained(str(folder / "text_encoder"), torch_dtype=torch.float32)
-        clip_g = CLIPTextModelWithProjection.from_pretrained(str(folder / "text_encoder_2"), torch_dtype=torch.float32)
-        t5_model = T5EncoderModel.from_pretrained(str(folder / "text_encoder_3"), torch_dtype=torch.float32) \
-            if t5 else None
+        from encoders.svd import variant_kwargs
+
+        def load(cls, sub, base="model"):
+            return cls.from_pretrained(str(folder / sub), torch_dtype=torch.float32, **variant_kwargs(folder / sub, base))
+
+        vae = load(AutoencoderKL, "vae", "diffusion_pytorch_model")
+        transformer = load(SD3Transformer2DModel, "transformer", "diffusion_pytorch_model")
+        clip_l = load(CLIPTextModelWithProjection, "text_encoder")
+        clip_g = load(CLIPTextModelWithProjection, "text_encoder_2")
+        t5_model = load(T5EncoderModel, "text_encoder_3") if t5 else None
         tokenizers, labels = _hf_tokenizers(folder, t5_length)
     text = SD3Text(clip_l, clip_g, t5_model, tokenizers, transformer.config.joint_attention_dim, t5_length, labels)
     return vae, transformer, text

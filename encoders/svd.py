@@ -97,8 +97,7 @@ def build_svd_modules(model_size: str, seed: int = 0, folder: Path | None = None
         # builds for counting): put it where everything else is.
         unet.to(torch.get_default_device())
         return vae, unet, image
-    kw = lambda sub, base: {"variant": "fp16"} if not any(  # noqa: E731 - only the fp16 file is there
-        (folder / sub / f"{base}{ext}").exists() for ext in (".safetensors", ".bin")) else {}
+    kw = lambda sub, base: variant_kwargs(folder / sub, base)  # noqa: E731
     vae = AutoencoderKLTemporalDecoder.from_pretrained(str(folder), subfolder="vae", torch_dtype=torch.float32,
                                                        **kw("vae", "diffusion_pytorch_model"))
     unet = UNetSpatioTemporalConditionModel.from_pretrained(str(folder), subfolder="unet", torch_dtype=torch.float32,
@@ -106,6 +105,13 @@ def build_svd_modules(model_size: str, seed: int = 0, folder: Path | None = None
     image = CLIPVisionModelWithProjection.from_pretrained(str(folder), subfolder="image_encoder",
                                                           torch_dtype=torch.float32, **kw("image_encoder", "model"))
     return vae, unet, image
+
+
+def variant_kwargs(folder: Path, base: str) -> dict:
+    """``from_pretrained`` kwargs for a Hugging Face folder that holds only the fp16 variant of ``base``
+    (``<base>.fp16.safetensors``, as some published repos do); weights are upcast to float32 on load."""
+    plain = any((folder / f"{base}{ext}").exists() for ext in (".safetensors", ".bin", ".safetensors.index.json"))
+    return {} if plain else {"variant": "fp16"}
 
 
 def locate_svd(config: EncoderConfig) -> Path:

@@ -97,7 +97,7 @@ def test_svd_full_size_counts_and_map():
 
 
 def test_svd_hf_layout_loads_through_the_full_path(svd, tmp_path):
-    svd.unet.save_pretrained(tmp_path / "unet")
+    svd.unet.save_pretrained(tmp_path / "unet", variant="fp16")  # only the fp16-named file, as some repos ship
     svd.vae.save_pretrained(tmp_path / "vae")
     svd.image_encoder.save_pretrained(tmp_path / "image_encoder")
     cfg = dataclasses.replace(ENCODERS.get("svd"), weights=str(tmp_path))
