@@ -11,6 +11,8 @@
     in ORCA's learnable-condition step (frozen weights: no weight gradients);
 * achieved = counted FLOPs / measured seconds, in fp32 and bf16 autocast, against the peak of the same
   dtype and thread count;
+* the bf16 forward + backward again with the U-Net in ``channels_last`` (oneDNN's preferred layout), and
+  with diffusers' classic attention processor (bmm + softmax) instead of the fused SDPA kernel;
 * where the time goes: torch.profiler self-time per op category for the bf16 forward + backward.
 
 Random full-size weights (speed does not depend on the values).
@@ -70,10 +72,14 @@ def count_flops(fn) -> int:
     return int(counter.get_total_flops())
 
 
-CATEGORIES = (("conv", ("conv",)), ("matmul", ("addmm", "mm", "bmm", "matmul", "linear", "baddbmm")),
-              ("attention", ("scaled_dot_product", "_flash_attention", "softmax")),
+CATEGORIES = (("conv", ("conv", "mkldnn_convolution", "_convolution", "convolution_backward")),
+              ("matmul", ("addmm", "mm", "bmm", "matmul", "linear", "baddbmm", "mkldnn_matmul")),
+              ("attention", ("scaled_dot_product", "_scaled_dot_product", "_flash_attention", "softmax",
+                             "_softmax", "_softmax_backward_data")),
               ("group/layer norm", ("group_norm", "layer_norm", "native_group_norm", "native_layer_norm")),
-              ("dtype casts / copies", ("copy_", "to", "_to_copy", "contiguous", "clone")))
+              ("dtype casts / copies", ("copy_", "to", "_to_copy", "contiguous", "clone")),
+              ("elementwise", ("add", "mul", "silu", "gelu", "sigmoid", "div", "sub", "add_", "mul_", "fill_",
+                               "silu_backward", "gelu_backward", "sigmoid_backward")))
 
 
 def where_time_goes(fn) -> dict:
@@ -89,7 +95,10 @@ def where_time_goes(fn) -> dict:
                                                        for k in keys)), "other")
         cats[cat] += ev.self_cpu_time_total / 1000.0
     total = sum(cats.values())
-    return {k: {"ms": round(v, 1), "share": round(v / total, 3)} for k, v in sorted(cats.items(), key=lambda x: -x[1])}
+    top = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]
+    return {"categories": {k: {"ms": round(v, 1), "share": round(v / total, 3)}
+                           for k, v in sorted(cats.items(), key=lambda x: -x[1])},
+            "top_ops": {e.key: round(e.self_cpu_time_total / 1000.0, 1) for e in top}}
 
 
 def build_sd(size: str):
@@ -155,6 +164,32 @@ def main(argv=None) -> int:
                       "of_peak": round(rate / peak[f"{dt} x{nt}"], 3)}
         result["paths"][name] = row
         say(f"{name}: {row}")
+    # Memory layout: oneDNN's bf16 convolutions prefer NHWC; the U-Net in channels_last, same FLOPs.
+    name = f"unet down+mid forward+backward (batch {args.batch})"
+    enc.unet.to(memory_format=torch.channels_last)
+    zb = zb.contiguous(memory_format=torch.channels_last)
+    with autocast("bf16"):
+        s = best_seconds(fwd_bwd, args.repeats)
+    rate = result["paths"][name]["gflop"] / s
+    result["paths"][name]["bf16 channels_last"] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1),
+                                                   "gflops": round(rate, 1), "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3)}
+    say(f"bf16 channels_last: {result['paths'][name]['bf16 channels_last']}")
+    enc.unet.to(memory_format=torch.contiguous_format)
+    zb = zb.contiguous()
+    # Attention: diffusers' default SDPA processor (a fused flash kernel on the CPU) vs the classic one
+    # (baddbmm + softmax + bmm), whose backward is plain matmuls.
+    from diffusers.models.attention_processor import AttnProcessor
+
+    default = enc.unet.attn_processors
+    enc.unet.set_attn_processor(AttnProcessor())
+    with autocast("bf16"):
+        s = best_seconds(fwd_bwd, args.repeats)
+    rate = result["paths"][name]["gflop"] / s  # FlopCounter counts the same attention FLOPs either way
+    result["paths"][name]["bf16 classic attention"] = {
+        "seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1), "gflops": round(rate, 1),
+        "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3)}
+    say(f"bf16 classic attention: {result['paths'][name]['bf16 classic attention']}")
+    enc.unet.set_attn_processor(default)
     if not args.no_profile:
         with autocast("bf16"):
             fwd_bwd()

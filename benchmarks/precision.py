@@ -129,7 +129,15 @@ def measure(size: str, batch: int, repeats: int, say) -> dict:
         row["speedup"] = round(row["fp32"] / row["bf16"], 2)
         out["timing_ms_per_frame"][name] = row
         say(f"{name}: {row}")
-    row = {p: round(1000 * seconds(lambda: train_step(p), repeats) / batch, 2) for p in PRECISIONS}
+    import resource
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    row = {}
+    for p in PRECISIONS:
+        row[p] = round(1000 * seconds(lambda: train_step(p), repeats) / batch, 2)
+        # Process peak so far: the growth over the inference paths is the step's activations (upper bound).
+        row[f"peak_rss_gib_after_{p}"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20, 2)
+    row["peak_rss_gib_before"] = round(rss0, 2)
     row["speedup"] = round(row["fp32"] / row["bf16"], 2)
     out["timing_ms_per_frame"]["orca training step (fwd+bwd)"] = row
     say(f"orca training step: {row}")
