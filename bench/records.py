@@ -1,6 +1,8 @@
 """Result records: one JSON per (task, method, seed, profile), written atomically, schema-checked.
 
-Path: ``<results>/runs/<profile>/<suite>/<task>/<method>/seed<seed>.json``.  Schema (version 1):
+Path: ``<results>/runs/<profile label>/<suite>/<task>/<method>/seed<seed>.json``, the label being the
+profile's name plus a hash of result-changing overrides (``bench.runkey``).  Tables read one label's records
+through ``profile_records``.  Schema (version 1):
 
     schema        1
     status        "ok" | "failed"

@@ -1,9 +1,14 @@
 """One run = (task, method, seed, profile): demos -> frozen cache -> behaviour cloning with periodic online
 evaluation -> one record.
 
-A run checkpoints after every evaluation (``results/checkpoints/...partial.pt``) and resumes there when
-restarted; the record is written atomically at the end, so a killed run leaves no partial record.  A run
-that fails is recorded as failed (status, error) and the caller goes on.
+A run checkpoints after every evaluation (``results/checkpoints/...partial.pt``, ``bench.checkpoint``) and
+resumes there when restarted; the record is written atomically at the end, so a killed run leaves no
+partial record.  A run that fails is recorded as failed (status, error) and the caller goes on; an ok
+record it replaces is kept beside it.  Every path comes from the run's ``bench.runkey.RunKey``.
+
+Pieces: ``execute`` sets a run up and calls ``bench.train.train`` with an ``EvalSchedule`` (evaluation,
+videos, tracking and the resume point after each epoch); ``Checkpointer`` reads and writes checkpoints;
+``_base_record`` / ``_finish_record`` / ``_failed_record`` build the record.
 """
 from __future__ import annotations
 
