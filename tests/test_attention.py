@@ -124,7 +124,8 @@ def test_command_draws_a_run_checkpoint_with_its_trained_condition(tmp_path):
         cond.task_prompt.fill_(0.5)
     ck = tmp_path / "seed0.pt"
     save_torch(ck, {"config": cfg.to_dict(), "overrides": cfg.overrides(), "task": cfg.task.name,
-                    "method": cfg.method.name, "seed": 0, "profile": "tiny",
+                    "method": cfg.method.name, "seed": 0, "profile": "tiny", "feature_shape": [64, 2, 2],
+                    "action_dim": 4,  # a final checkpoint's keys (bench.checkpoint.FINAL_KEYS); not read here
                     "agent": {f"condition.{k}": v for k, v in cond.state_dict().items()}})
     from bench.attention import load_run
 
