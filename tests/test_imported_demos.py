@@ -30,12 +30,7 @@ def _official_paths(rng):
 @pytest.fixture()
 def imported(tmp_path, monkeypatch):
     from suites.cortexbench import import_pickle
-    from suites.render import ensure_gl_backend
 
-    # import_pickle builds the DMC env (dm_control loads Mesa's EGL) without rendering through
-    # suites.render, which is what preloads triton; diffusers imported later in this process would then
-    # segfault (the trap suites/render.py documents).  Preload it here.
-    ensure_gl_backend()
     monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "demos"))
     paths = _official_paths(np.random.default_rng(0))
     f = tmp_path / "dmc_reacher_easy-v1.pickle"
