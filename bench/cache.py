@@ -74,6 +74,8 @@ class DiskCache:
             return None
         try:
             value = load(path)
+        except MemoryError:  # the machine's problem, not the entry's
+            raise
         except Exception as e:  # noqa: BLE001 - any failure to read a cache entry means: compute it again
             if heal and path.exists():
                 set_aside(path, "corrupt", f"is an unreadable cache entry ({type(e).__name__}: {_first_line(e)}); "

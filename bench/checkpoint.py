@@ -47,6 +47,8 @@ class Checkpointer:
             ck = load_torch(path)
             if not isinstance(ck, dict) or any(k not in ck for k in PARTIAL_KEYS):
                 raise ValueError(f"lacks {[k for k in PARTIAL_KEYS if not isinstance(ck, dict) or k not in ck]}")
+        except MemoryError:  # the machine's problem, not the file's
+            raise
         except Exception as e:  # noqa: BLE001 - truncated, not a checkpoint, written by other code
             set_aside(path, "corrupt", f"is an unreadable resume point ({type(e).__name__}: "
                                        f"{str(e).splitlines()[0][:160] if str(e) else ''}); starting from epoch 0")
