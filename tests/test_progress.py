@@ -60,6 +60,18 @@ def test_a_resumed_stage_counts_from_where_it_started(stderr):
     assert stderr.getvalue().startswith("train z: 10/10 epoch")
 
 
+def test_a_counter_off_a_terminal_shows_its_postfix(stderr, monkeypatch):  # bench demos' per-task counter
+    monkeypatch.setenv(progress.SECONDS_ENV, "0")
+    with progress.Progress("pen                   ", total=4, unit="demo", initial=1) as bar:
+        for seed in (5, 6, 7):
+            bar.set_postfix(seed=seed, quality="0.9")
+            bar.update(1)
+    lines = stderr.getvalue().splitlines()
+    assert lines == [l for l in lines if l.startswith("pen: ")] and len(lines) == 3, lines
+    assert lines[0].startswith("pen: 2/4 demo, ") and lines[0].endswith(", seed 5, quality 0.9 ...")
+    assert lines[-1].startswith("pen: 4/4 demo, ") and lines[-1].endswith(", seed 7, quality 0.9")
+
+
 def test_on_a_terminal_it_is_a_tqdm_bar(monkeypatch):
     monkeypatch.delenv(progress.QUIET_ENV, raising=False)
     term = _Terminal()

@@ -14,6 +14,9 @@ def add_parser(sub):
     p.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     p.add_argument("--video", type=int, default=0, metavar="N", help="write videos of N episodes")
     p.add_argument("--results-dir", default=None, help="where videos go (default: beside the run's results)")
+    p.add_argument("--retrain", action="store_true",
+                   help="a record without its checkpoint (checkpoints are not committed): rerun the record's settings "
+                        "first to recreate it, and check the rerun reproduces the record")
     return p
 
 
@@ -41,9 +44,17 @@ def load_saved_agent(run: str):
         if rec["status"] != "ok":
             raise UserError(f"run {run!r} failed, so it has no trained state to evaluate",
                             "rerun it with `bench run ... --force`")
+        from bench.runkey import RunKey
+
+        if not RunKey.from_record_path(path).matches(rec):  # its checkpoint is found through its place
+            raise UserError(f"record {run!r} is not where its run's record goes (it says {rec['profile']} / "
+                            f"{rec['task']} / {rec['method']} / seed {rec['seed']})",
+                            "give the record at its own place under results/runs, or the run's checkpoint")
     ck_path = checkpoint_for(path)
     if not ck_path.exists():
-        raise UserError(f"run {run!r} has no checkpoint at {str(ck_path)!r}", "rerun it with `bench run ... --force`")
+        fix = ("add --retrain to recreate it from the record's settings (checkpoints are not committed)"
+               if path.suffix == ".json" else "rerun it with `bench run ... --force`")
+        raise UserError(f"run {run!r} has no checkpoint at {str(ck_path)!r}", fix)
     ck = load_final(ck_path)
     spec = AgentSpec(ck["task"], ck["method"], ck["seed"], ck["profile"], ck["overrides"],
                      tuple(ck["feature_shape"]), ck["action_dim"], ck.get("condition_extra", {}))
@@ -56,12 +67,34 @@ def load_saved_agent(run: str):
     return cfg, agent, ck, spec
 
 
+def _retrain_if_missing(run: str, progress: bool) -> None:
+    import sys
+
+    from bench.retrain import retrain
+
+    path = Path(run)
+    if path.suffix != ".json":
+        raise UserError("--retrain needs a record (results/runs/...json)", "give the run's record instead of its checkpoint")
+    if not path.exists() or checkpoint_for(path).exists():
+        return  # a missing record is reported by load_saved_agent; an existing checkpoint needs nothing
+    print(f"bench eval: no checkpoint for {run}: retraining it from the record's settings", file=sys.stderr)
+    done = retrain(path, progress=progress)
+    if done.reproduced:
+        print(f"bench eval: the retrained run reproduces the record exactly ({done.seconds:.0f} s); "
+              f"checkpoint {done.checkpoint}", file=sys.stderr)
+    else:
+        print(f"bench eval: warning: the retrained run does NOT reproduce the record ({done.difference}); "
+              f"evaluating the retrained checkpoint {done.checkpoint}", file=sys.stderr)
+
+
 def run(args) -> int:
     from bench.evaluate import Evaluator, write_video
 
     for flag, value, least in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1), ("--video", args.video, 0)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    if args.retrain:
+        _retrain_if_missing(args.run, progress=not args.quiet)
     cfg, agent, ck, spec = load_saved_agent(args.run)
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
     with Evaluator(agent, cfg, spec, args.workers) as evaluator:

@@ -1,0 +1,50 @@
+"""`bench eval --retrain`: a committed record without its checkpoint is recreated in one step, or refused
+before any work; the full rerun (and its reproduction check) is README's `bench eval` in test_readme.py."""
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from bench.cli import main
+from bench.errors import UserError
+from bench.retrain import difference, retrain
+
+RECORD = Path(__file__).resolve().parents[1] / "results/runs/tiny/metaworld/hammer/scr/seed0.json"
+
+
+@pytest.fixture
+def record(tmp_path):
+    dest = tmp_path / "results/runs/tiny/metaworld/hammer/scr/seed0.json"
+    dest.parent.mkdir(parents=True)
+    shutil.copy(RECORD, dest)
+    return dest
+
+
+def test_a_missing_checkpoint_names_the_one_step_fix(record, capsys):
+    assert main(["eval", "--run", str(record)]) == 2
+    err = capsys.readouterr().err
+    assert "has no checkpoint" in err and "add --retrain" in err
+
+
+def test_a_record_made_with_other_settings_is_refused_before_any_work(record, monkeypatch):
+    rec = json.loads(record.read_text())
+    rec["config"]["profile"]["epochs"] = rec["config"]["profile"]["epochs"] + 1  # as if a default changed since
+    record.write_text(json.dumps(rec))
+    import bench.runner
+
+    monkeypatch.setattr(bench.runner, "execute", lambda *a, **k: pytest.fail("trained a stale record"))
+    with pytest.raises(UserError, match="other settings than its names give today"):
+        retrain(record)
+    assert main(["eval", "--run", str(record), "--retrain"]) == 2
+
+
+def test_difference_names_what_a_rerun_changed():
+    rec = json.loads(RECORD.read_text())
+    assert difference(rec, json.loads(RECORD.read_text())) == ""
+    other = json.loads(RECORD.read_text())
+    other["evaluations"][-1]["episodes"][0]["return"] += 1e-9  # the same mean, another episode return
+    assert "episodes or training loss differ" in difference(rec, other)
+    other = json.loads(RECORD.read_text())
+    other["train"]["loss"][0] += 1e-9
+    assert difference(rec, other) == "the training losses differ"
