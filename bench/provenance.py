@@ -9,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 
 #: Packages whose versions change results; pinned in pyproject.toml and recorded in every record.
-PINNED = ("mujoco", "dm-control", "metaworld", "gymnasium", "gymnasium-robotics")
+PINNED = ("mujoco", "dm-control", "metaworld", "gymnasium", "gymnasium-robotics", "robosuite", "libero")
 RECORDED = PINNED + ("torch", "torchvision", "diffusers", "transformers", "open_clip_torch", "timm", "numpy")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
