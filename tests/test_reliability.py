@@ -76,6 +76,12 @@ def test_real_runner_sweep_with_set_skips_the_second_time_and_the_table_shows_it
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     last = read_record(key.record)["evaluations"][-1]
     assert out["profile"] == key.label and out["mean"] == last["mean"] > 0
+    # A copy of the record under the profile's own label is not that run's: refused, not evaluated.
+    stray = RunKey(key.results_dir, "tiny", key.suite, key.task, key.method, key.seed).record
+    stray.parent.mkdir(parents=True)
+    stray.write_text(key.record.read_text())
+    assert main(["eval", "--run", str(stray)]) == 2
+    assert "is not where its run's record goes" in capsys.readouterr().err
 
 
 # --- self-healing storage -------------------------------------------------------------------------------
