@@ -91,6 +91,8 @@ class Summary:
     #: Set by a dry run: the runs that would start (``outcomes`` then holds only the skipped ones).
     would_run: tuple[RunSpec, ...] = ()
     dry_run: bool = False
+    #: The runs' profile labels (``tiny-1a2b3c4d`` under result-changing overrides): where their records go.
+    labels: tuple[str, ...] = ()
 
     def by_status(self, status: str) -> list[Outcome]:
         return [o for o in self.outcomes if o.status == status]
@@ -102,11 +104,12 @@ class Summary:
 
     def format(self) -> str:
         done, skipped, failed = (self.by_status(s) for s in ("done", "skipped", "failed"))
+        profile = ", ".join(self.labels) or self.profile
         if self.dry_run:
-            return (f"dry run of sweep {', '.join(self.tables)} (profile {self.profile}, seeds "
+            return (f"dry run of sweep {', '.join(self.tables)} (profile {profile}, seeds "
                     f"{','.join(map(str, self.seeds))}): {len(self.would_run)} would run, {len(skipped)} skipped "
                     "(ok record exists)" + "".join(f"\n  not run: {u}" for u in self.unavailable + self.invalid))
-        lines = [f"sweep {', '.join(self.tables)} (profile {self.profile}, launcher {self.launcher}, seeds "
+        lines = [f"sweep {', '.join(self.tables)} (profile {profile}, launcher {self.launcher}, seeds "
                  f"{','.join(map(str, self.seeds))}): {len(self.outcomes)} runs: {len(done)} done, "
                  f"{len(skipped)} skipped (ok record exists), {len(failed)} failed; {self.seconds:.1f} s"]
         if failed:
@@ -423,13 +426,14 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     p = plan(tables, profile, seeds, results_dir, tasks, methods, overrides, force, validate)
     names = tuple(t if isinstance(t, str) else t.name for t in tables)
     skipped = [Outcome(s, "skipped") for s in p.skipped]
+    labels = _labels(p.runs + p.skipped)
     if dry_run:
         for s in p.skipped:
             log(f"skip {s.key} (ok record exists)")
         for s in p.runs:
             log(f"would run {s.key}")
         return Summary(names, launcher, profile, seeds, tuple(skipped), p.unavailable, time.time() - t0,
-                       p.invalid, would_run=p.runs, dry_run=True)
+                       p.invalid, would_run=p.runs, dry_run=True, labels=labels)
     if p.runs:
         from bench.io import check_writable_dir
 
@@ -446,7 +450,19 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
         done = run_ray(p.runs, run_fn, jobs, ray, log)
     order = {s.key: i for i, s in enumerate(p.skipped + p.runs)}
     outcomes = sorted(skipped + done, key=lambda o: order[o.spec.key])
-    return Summary(names, launcher, profile, seeds, tuple(outcomes), p.unavailable, time.time() - t0, p.invalid)
+    return Summary(names, launcher, profile, seeds, tuple(outcomes), p.unavailable, time.time() - t0, p.invalid,
+                   labels=labels)
+
+
+def _labels(specs: Sequence[RunSpec]) -> tuple[str, ...]:
+    """The profile labels of ``specs`` (one per distinct set of overrides; settings are checked by then)."""
+    out: dict[str, None] = {}
+    for spec in specs:
+        try:
+            out[spec.run_key().label] = None
+        except UserError:
+            continue
+    return tuple(out)
 
 
 def parse_list(text: str | None) -> list[str] | None:

@@ -53,7 +53,7 @@ def test_real_runner_sweep_with_set_skips_the_second_time_and_the_table_shows_it
 
     lines: list[str] = []
     dry = sw.sweep([GRID], "local", seeds=(0, 1), results_dir=tmp_path, overrides=FAST, log=lines.append, dry_run=True)
-    assert "0 would run, 2 skipped" in dry.format()
+    assert f"(profile {key.label}, seeds 0,1): 0 would run, 2 skipped" in dry.format()
     assert lines == [f"skip {TASK}/state-oracle/seed0 (ok record exists)",
                      f"skip {TASK}/state-oracle/seed1 (ok record exists)"]
     second = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, overrides=FAST, log=lambda _: None)
