@@ -3,7 +3,8 @@
 A run is (task, method, seed, profile label).  The label is the profile's name, plus a hash of any
 result-changing overrides (``tiny-1a2b3c4d``), so runs with other settings never share a record with
 (and are never skipped as) the profile's own runs.  The runner, the sweep's plan, ``bench eval``,
-``bench attention`` and ``bench table`` all find a run's files through ``RunKey``:
+``bench attention`` and ``bench table`` all find a run's files through ``RunKey``, and decide whether a run
+is finished with ``current_ok_record``:
 
     <results>/runs/<label>/<suite>/<task>/<method>/seed<k>.json          record
     <results>/checkpoints/<label>/<suite>/<task>/<method>/seed<k>.pt     final trained state
@@ -95,6 +96,62 @@ class RunKey:
         """Whether ``record`` is this run's (what a record at this key's path must say about itself)."""
         return (record.get("profile"), record.get("suite"), record.get("task"), record.get("method"),
                 record.get("seed")) == (self.label, self.suite, self.task, self.method, self.seed)
+
+
+# --- is a run finished?  (the runner's skip check and the sweep plan's: one function) --------------------
+def current_ok_record(path: str | Path, cfg=None) -> dict[str, Any] | None:
+    """The record at ``path`` if it is ok and (given ``cfg``) made with today's settings; else None
+    (missing, unreadable, failed or stale: the run is redone)."""
+    from bench.records import read_record
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = read_record(path)
+    except UserError:
+        return None
+    ok = record["status"] == "ok" and (cfg is None or record_is_current(record, cfg))
+    return record if ok else None
+
+
+def record_is_current(record: dict[str, Any], cfg) -> bool:
+    """True unless the record was made with other settings than ``cfg`` resolves to today (a profile,
+    encoder or condition default changed since): such a record is stale and the run is redone."""
+    import json
+
+    if "config" not in record:
+        return True
+    now = json.loads(json.dumps(cfg.to_dict(), default=str))
+    then = record["config"]
+    if set(now) != set(then):
+        return False
+    sections = {"profile": cfg.profile, "encoder": cfg.encoder, "condition": cfg.condition, "method": cfg.method}
+    return all(_same_settings(now[k], then[k], sections.get(k)) for k in now)
+
+
+def _same_settings(now: Any, then: Any, config: Any) -> bool:
+    """Equal, except that a setting added to a config class since the record was made counts as equal when
+    it is at its declared default (new settings default to the old behaviour; any other value is not the
+    record's run)."""
+    import dataclasses
+    import json
+
+    if now == then or not (isinstance(now, dict) and isinstance(then, dict)) or not dataclasses.is_dataclass(config):
+        return now == then
+    if set(then) - set(now):
+        return False  # a setting the record has is gone: the code changed under it
+    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else
+                (f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+                for f in dataclasses.fields(config)}
+    for key in now:
+        if key in then:
+            if now[key] != then[key]:
+                return False
+        elif key not in defaults or defaults[key] is dataclasses.MISSING or \
+                now[key] != json.loads(json.dumps(defaults[key], default=str)):
+            return False
+    return True
 
 
 def _is_hash(text: str) -> bool:

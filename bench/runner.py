@@ -31,7 +31,7 @@ from bench.perf import frame_latency_ms
 from bench.precision import autocast, device_type
 from bench.provenance import git_commit, machine, package_versions
 from bench.records import SCHEMA_VERSION, read_record, write_record
-from bench.runkey import RunKey, profile_label
+from bench.runkey import RunKey, current_ok_record, profile_label, record_is_current  # noqa: F401 (re-exported)
 from bench.tracking import Tracker
 from bench.train import make_optimizer, train
 from suites.render import RENDER_SETTINGS
@@ -237,59 +237,6 @@ def _demo_frames_fn(cfg: RunConfig, demos):
         return torch.from_numpy(demo_frames(cfg.task, demos, cfg.profile.image_size))
 
     return frames
-
-
-def current_ok_record(path: str | Path, cfg: RunConfig | None = None) -> dict[str, Any] | None:
-    """The record at ``path`` if it is ok and (given ``cfg``) made with today's settings; else None
-    (missing, unreadable, failed or stale: the run is redone)."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    try:
-        record = read_record(path)
-    except UserError:
-        return None
-    ok = record["status"] == "ok" and (cfg is None or record_is_current(record, cfg))
-    return record if ok else None
-
-
-def record_is_current(record: dict[str, Any], cfg: RunConfig) -> bool:
-    """True unless the record was made with other settings than ``cfg`` resolves to today (a profile,
-    encoder or condition default changed since): such a record is stale and the run is redone."""
-    import json
-
-    if "config" not in record:
-        return True
-    now = json.loads(json.dumps(cfg.to_dict(), default=str))
-    then = record["config"]
-    if set(now) != set(then):
-        return False
-    sections = {"profile": cfg.profile, "encoder": cfg.encoder, "condition": cfg.condition, "method": cfg.method}
-    return all(_same_settings(now[k], then[k], sections.get(k)) for k in now)
-
-
-def _same_settings(now: Any, then: Any, config: Any) -> bool:
-    """Equal, except that a setting added to a config class since the record was made counts as equal when
-    it is at its declared default (new settings default to the old behaviour; any other value is not the
-    record's run)."""
-    import dataclasses
-    import json
-
-    if now == then or not (isinstance(now, dict) and isinstance(then, dict)) or not dataclasses.is_dataclass(config):
-        return now == then
-    if set(then) - set(now):
-        return False  # a setting the record has is gone: the code changed under it
-    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else
-                (f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
-                for f in dataclasses.fields(config)}
-    for key in now:
-        if key in then:
-            if now[key] != then[key]:
-                return False
-        elif key not in defaults or defaults[key] is dataclasses.MISSING or \
-                now[key] != json.loads(json.dumps(defaults[key], default=str)):
-            return False
-    return True
 
 
 def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides: dict | None = None,

@@ -189,8 +189,8 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
 
 def _has_ok_record(spec: RunSpec) -> bool:
     """Whether the run's record (at its run key's path) is ok and made with what its settings resolve to
-    today: the runner's own skip check (``bench.runner.current_ok_record``)."""
-    from bench.runner import current_ok_record
+    today: the runner's own skip check (``bench.runkey.current_ok_record``)."""
+    from bench.runkey import current_ok_record
 
     try:
         cfg = spec.config()
