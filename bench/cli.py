@@ -50,11 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         args = build_parser().parse_args(argv)
-        if args.global_quiet or getattr(args, "quiet", False):
-            from bench.progress import set_quiet
+        from bench.progress import quiet_while
 
-            set_quiet()  # an env var: sweep, evaluation and demo workers inherit it
-        result = args._run(args)
+        with quiet_while(args.global_quiet or getattr(args, "quiet", False)):  # workers inherit it (an env var)
+            result = args._run(args)
         return int(result or 0)
     except UserError as e:
         print(f"bench: error: {e.problem}" + (f"\n  fix: {e.fix}" if e.fix else ""), file=sys.stderr)

@@ -12,6 +12,7 @@ results (``bench eval`` prints JSON there).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -30,6 +31,21 @@ def quiet() -> bool:
 def set_quiet(on: bool = True) -> None:
     """Quiet for this process and every process it starts (they inherit the environment)."""
     os.environ[QUIET_ENV] = "1" if on else "0"
+
+
+@contextlib.contextmanager
+def quiet_while(on: bool = True):
+    """Quiet inside the block when ``on`` (the env var its workers inherit), as before after it."""
+    before = os.environ.get(QUIET_ENV)
+    if on:
+        set_quiet()
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(QUIET_ENV, None)
+        else:
+            os.environ[QUIET_ENV] = before
 
 
 def mode() -> str:

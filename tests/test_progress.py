@@ -97,12 +97,19 @@ def test_global_and_per_command_quiet_reach_worker_processes(monkeypatch):
     for argv in (["--quiet", "list", "tasks"], ["list", "tasks", "--quiet"]):
         args = build_parser().parse_args(argv)
         assert args.global_quiet or args.quiet
+    import bench.commands.list as list_command
+
+    seen = []
+
+    def child(args):  # what a worker the command starts would see
+        seen.append(subprocess.run([sys.executable, "-c", "from bench.progress import quiet; print(quiet())"],
+                                   capture_output=True, text=True).stdout.strip())
+
+    monkeypatch.setattr(list_command, "run", child)
     from bench.cli import main
 
-    assert main(["--quiet", "list", "profiles"]) == 0
-    out = subprocess.run([sys.executable, "-c", "from bench.progress import quiet; print(quiet())"],
-                         capture_output=True, text=True)  # a child, as a spawned worker is
-    assert out.stdout.strip() == "True"
+    assert main(["--quiet", "list", "profiles"]) == 0 and main(["list", "profiles"]) == 0
+    assert seen == ["True", "False"] and not progress.quiet()  # and this process is as it was
 
 
 def bench(*args, cwd=None):
