@@ -235,6 +235,8 @@ def test_bad_files_and_flags_give_one_line(tmp_path, capsys, monkeypatch):
         (["eval", "--run", str(tmp_path / "nothing.json")], "no run at"),
         (["eval", "--run", str(tmp_path / "seed0.pt"), "--episodes", "-1"], "bad --episodes -1"),
     ]
+    for flag in ("--video", "--eval-workers"):
+        cases.append((["run", "--task", "drawer-open", "--method", "state-oracle", flag, "-1"], f"bad {flag} -1"))
     truncated = tmp_path / "seed0.pt"
     truncated.write_bytes(b"PK\x03\x04 not a whole checkpoint")
     cases.append((["eval", "--run", str(truncated)], f"cannot read checkpoint '{truncated}'"))

@@ -87,6 +87,9 @@ def run(args) -> int:
     tasks = resolve_tasks(args.suite, args.task)
     overrides = collect_overrides(args)
     seeds = parse_seeds(args.seeds, profile.seeds)
+    for flag, value, least in (("--video", args.video, 0), ("--eval-workers", args.eval_workers, 1)):
+        if value is not None and value < least:
+            raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
     for task in tasks:  # validate every run before doing any work
         check_source(resolve_run(task, method, seeds[0], args.profile, overrides))
     failed = []
