@@ -40,6 +40,9 @@ class ConditionInputs:
     textual_inversion_steps: int = 0
     cache_dir: str = ""
     extra: dict = field(default_factory=dict)
+    #: The profile, for encoders a condition builds itself (ORCA's visual encoder): ``bench.build.profile_encoder``
+    #: gives them the profile's settings (weights, input size) as the run's own encoder gets them.
+    profile: Any = None
 
 
 @dataclass(frozen=True)

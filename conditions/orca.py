@@ -124,7 +124,11 @@ class OrcaCondition(Condition):
 
         if config.visual_encoder not in ENCODERS:
             ENCODERS.get(config.visual_encoder)  # raises the UserError listing the names
-        venc = ENCODERS.get(config.visual_encoder).build(inputs.model_size, FROZEN_ENCODER_SEED)
+        from bench.build import profile_encoder
+
+        vcfg = profile_encoder(config.visual_encoder, inputs.profile) if inputs.profile is not None \
+            else ENCODERS.get(config.visual_encoder)
+        venc = vcfg.build(inputs.model_size, FROZEN_ENCODER_SEED)
         venc.eval().requires_grad_(False)
         # Channels of the dense map, from one probe frame (the channel count does not depend on its size).
         with torch.no_grad():

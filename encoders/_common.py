@@ -156,7 +156,15 @@ def locate_folder(config, default_id: str, files: list[str], weights: list[tuple
     if missing:
         raise UserError(f"weights folder {str(folder)!r} for encoder {config.name!r} lacks {'; '.join(missing)}",
                         f"put {default_id}'s files there: {'; '.join(wanted)}")
+    verify_card(folder)
     return folder
+
+
+def verify_card(path: Path) -> None:
+    """Weights made by ``bench pretrain`` carry a card with every file's checksum: check them before loading."""
+    from pretraining.weights import verify_folder
+
+    verify_folder(path)
 
 
 def locate_file(config, default_id: str, names: tuple[str, ...]) -> Path:
@@ -165,6 +173,7 @@ def locate_file(config, default_id: str, names: tuple[str, ...]) -> Path:
     setting = config.weights_setting() or default_id
     path = Path(setting).expanduser()
     if path.is_file():
+        verify_card(path)
         return path
     folders = [path] if path.is_dir() else []
     if not folders:
@@ -177,6 +186,7 @@ def locate_file(config, default_id: str, names: tuple[str, ...]) -> Path:
     for folder in folders:
         for name in names:
             if (folder / name).is_file():
+                verify_card(folder / name)
                 return folder / name
     where = f"folder {str(path)!r} lacks {' or '.join(names)}" if folders else \
         f"{setting!r} is neither a file, a folder nor a hub id in the offline HF cache"

@@ -45,7 +45,7 @@ class EncoderConfig:
         return "ORCA_WEIGHTS_" + self.name.upper().replace("-", "_").replace(".", "_")
 
     def weights_setting(self) -> str:
-        return self.weights or os.environ.get(self.weights_env_var(), "")
+        return repo_relative(self.weights or os.environ.get(self.weights_env_var(), ""))
 
     def weights_report(self) -> dict[str, Any]:
         """Where this encoder looks for real weights and whether they are there (``bench weights``)."""
@@ -87,8 +87,26 @@ class Encoder(nn.Module):
         return self.features(self.prepare(frames), context)
 
     def weights_id(self) -> str:
-        """Identifies the weights for cache keys: "seed:<n>" for tiny random weights, else the source."""
-        return getattr(self, "_weights_id", "unknown")
+        """Identifies the weights for cache keys: "tiny-seed<n>" for tiny random weights, else the source; for
+        weights with a model card (``bench pretrain``) also the card's digest, so retrained weights never
+        serve features cached from the old ones."""
+        wid = getattr(self, "_weights_id", "unknown")
+        from pretraining.weights import card_digest
+
+        digest = card_digest(wid.split(":")[0])
+        return f"{wid}@card:{digest}" if digest else wid
+
+
+def repo_relative(setting: str) -> str:
+    """A relative weights path that does not exist from the working directory but does under the repository
+    (``weights/sd15-small``, as profiles name shipped weights) -> that absolute path; else unchanged.  Configs
+    and records keep the relative form, so they are the same on every clone."""
+    if setting and not os.path.isabs(setting) and not Path(setting).expanduser().exists():
+        from bench.provenance import REPO_ROOT
+
+        if (REPO_ROOT / setting).exists():
+            return str(REPO_ROOT / setting)
+    return setting
 
 
 def resolve_weights_folder(config: EncoderConfig, default_hub_id: str, expected: list[str]) -> Path:
@@ -120,6 +138,9 @@ def resolve_weights_file(config: EncoderConfig, default_name: str) -> Path:
     setting = config.weights_setting()
     path = Path(setting).expanduser() if setting else None
     if path is not None and path.is_file():
+        from encoders._common import verify_card
+
+        verify_card(path)
         return path
     where = f"{str(path)!r} does not exist" if path else "no checkpoint file is set"
     raise UserError(

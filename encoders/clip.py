@@ -33,11 +33,26 @@ CHECKPOINT_NAMES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin"
 TINY_VISION = dict(layers=2, width=64, head_width=32, mlp_ratio=4.0, image_size=TINY_INPUT)
 
 
-def build_tower(arch: str, model_size: str):
+def folder_model_config(checkpoint: Path) -> dict | None:
+    """``model_cfg`` of the ``open_clip_config.json`` beside a checkpoint (open_clip's hub folders carry one;
+    so do the small pretrained weights of this project), else None."""
+    import json
+
+    path = Path(checkpoint).parent / "open_clip_config.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())["model_cfg"]
+    except (ValueError, KeyError) as e:
+        raise UserError(f"{str(path)!r} is not an open_clip config ({type(e).__name__}: {e})",
+                        "restore the file, or remove it to use the arch setting's config") from e
+
+
+def build_tower(arch: str, model_size: str, cfg: dict | None = None):
     import open_clip
     from open_clip.model import CLIPVisionCfg, _build_vision_tower
 
-    cfg = open_clip.get_model_config(arch)
+    cfg = cfg or open_clip.get_model_config(arch)
     if cfg is None:
         raise UserError(f"open_clip has no model config {arch!r}", "use e.g. ViT-L-14 or ViT-L-16")
     vision = dict(cfg["vision_cfg"])
@@ -93,7 +108,7 @@ class ClipConfig(EncoderConfig):
                 tower = build_tower(self.arch, model_size)
             return ClipImageEncoder(self, tower, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
         path = self.locate()
-        tower = build_tower(self.arch, "full")
+        tower = build_tower(self.arch, "full", folder_model_config(path))
         load_strict(tower, visual_state_dict(path), str(path), self.name)
         return ClipImageEncoder(self, tower, str(path))
 

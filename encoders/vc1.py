@@ -32,19 +32,29 @@ FULL = dict(patch_size=16, embed_dim=1024, depth=24, num_heads=16)
 TINY = dict(patch_size=16, embed_dim=64, depth=2, num_heads=2)
 
 
-def build_vit(model_size: str, img_size: int | None = None):
+def build_vit(model_size: str, img_size: int | None = None, arch: dict | None = None):
     from functools import partial
 
     from timm.models.vision_transformer import VisionTransformer
 
-    arch = TINY if model_size == "tiny" else FULL
+    arch = arch or (TINY if model_size == "tiny" else FULL)
     img_size = img_size or (TINY_INPUT if model_size == "tiny" else 224)
     return VisionTransformer(img_size=img_size, mlp_ratio=4.0, qkv_bias=True, num_classes=0, global_pool="",
                              class_token=True, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6), **arch)
 
 
-def vc1_state_dict(path: Path, model) -> dict[str, torch.Tensor]:
-    state = unwrap(load_state_dict_file(path))
+def arch_from_state(state: dict[str, torch.Tensor]) -> dict:
+    """The ViT arch of a checkpoint from its tensor shapes: width from ``pos_embed``, patch from the patch
+    projection, depth from the block count, heads at ViT's 64 channels each (ViT-B/L, and VC-1's).  The official
+    VC-1 file gives ViT-L/16 at 224 px (``FULL``); smaller checkpoints of the same family load the same way."""
+    width = int(state["pos_embed"].shape[-1])
+    patch = int(state["patch_embed.proj.weight"].shape[-1])
+    depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
+    return dict(patch_size=patch, embed_dim=width, depth=depth, num_heads=max(1, width // 64))
+
+
+def vc1_state_dict(state: dict[str, torch.Tensor], model) -> dict[str, torch.Tensor]:
+    """The encoder's tensors of an unwrapped MAE checkpoint, position grid resampled to ``model``'s."""
     state = {k: v for k, v in state.items() if "decoder" not in k and "mask_token" not in k}
     if "pos_embed" in state and state["pos_embed"].shape != model.pos_embed.shape:
         from timm.layers import resample_abs_pos_embed
@@ -92,8 +102,9 @@ class VC1Config(EncoderConfig):
                 model = build_vit(model_size, None if model_size == "tiny" else self.crop)
             return VC1Encoder(self, model, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
         path = self.locate()
-        model = build_vit("full", self.crop)
-        load_strict(model, vc1_state_dict(path, model), str(path), self.name)
+        raw = unwrap(load_state_dict_file(path))
+        model = build_vit("full", self.crop, arch_from_state(raw))
+        load_strict(model, vc1_state_dict(raw, model), str(path), self.name)
         return VC1Encoder(self, model, str(path))
 
 

@@ -110,7 +110,7 @@ class Trainer:
                                  **{k: float(v) for k, v in logs.items()}})
                 if self.step % (self.log_every * 5) == 0 or self.step == self.steps:
                     extra = " ".join(f"{k} {float(v):.4g}" for k, v in logs.items())
-                    print(f"pretrain {self.name}: step {self.step}/{self.steps} loss {float(loss):.4g} {extra} "
+                    print(f"pretrain {self.name}: step {self.step}/{self.steps} loss {float(loss.detach()):.4g} {extra} "
                           f"({self.seconds:.0f} s)", flush=True)
             if self.step % self.ckpt_every == 0 or self.step == self.steps:
                 self.save()

@@ -295,7 +295,7 @@ def test_sd_weights_ids_differ_by_seed():
 
 # -- loading paths with tiny weights in the official layouts ------------------------------------------
 def test_vc1_checkpoint_layout_loads_weights_only(tmp_path):
-    from encoders._common import load_strict
+    from encoders._common import load_state_dict_file, load_strict, unwrap
     from encoders.vc1 import build_vit, vc1_state_dict
 
     src = tiny("vc1")
@@ -305,7 +305,7 @@ def test_vc1_checkpoint_layout_loads_weights_only(tmp_path):
     path = tmp_path / "vc1_vitl.pth"
     torch.save({"model": state, "args": argparse.Namespace(lr=1e-3), "epoch": 182}, path)
     model = build_vit("tiny")
-    load_strict(model, vc1_state_dict(path, model), str(path), "vc1")
+    load_strict(model, vc1_state_dict(unwrap(load_state_dict_file(path)), model), str(path), "vc1")
     x = src.prepare(frames())
     with torch.no_grad():
         torch.testing.assert_close(model.forward_features(x), src.model.forward_features(x))

@@ -55,6 +55,8 @@ class DinoRecipe(RecipeConfig):
     lr: float = 1e-3
     teacher_temp: float = 0.04
     student_temp: float = 0.1
+    #: EMA momentum of the teacher at the start (cosine to 1 by the end).
+    teacher_momentum: float = 0.996
     description: ClassVar[str] = ("dinov2-small: DINO self-distillation (EMA teacher, 2 global + 4 local crops) on "
                                   "corpus frames; Dinov2Model 64 px / patch 8, width 64, 4 layers.")
 
@@ -71,6 +73,7 @@ class DinoRecipe(RecipeConfig):
             torch.manual_seed(self.seed)
             student = Student(Dinov2Model(Dinov2Config(**CONFIG)), DinoHead(CONFIG["hidden_size"]))
         teacher = copy.deepcopy(student).requires_grad_(False)
+        initial = copy.deepcopy(student).requires_grad_(False)
         center = torch.zeros(1, PROTOTYPES)
         tr = Trainer(self.name, {"student": student, "teacher": teacher}, self.steps, self.lr, self.seed,
                      self.workdir(), warmup=self.warmup, weight_decay=0.04)
@@ -83,15 +86,16 @@ class DinoRecipe(RecipeConfig):
             n = lambda v: normalise(v, IMAGENET_MEAN, IMAGENET_STD)  # noqa: E731
             return [n(v) for v in glob], [n(v) for v in loc]
 
-        def loss_fn(step, g):
+        def loss_fn(step, g, net=student, update=True):
             nonlocal center
             x = to_float(pool.frames[pool.batch(self.batch, g)])
             glob, loc = crops(x, g)
             with torch.no_grad():
                 t_out = teacher(torch.cat(glob))
                 t_prob = F.softmax((t_out - center) / self.teacher_temp, -1).chunk(2)
-                center = 0.9 * center + 0.1 * t_out.mean(0, keepdim=True)
-            s_out = [student(torch.cat(glob))] + [student(torch.cat(loc))]
+                if update:
+                    center = 0.9 * center + 0.1 * t_out.mean(0, keepdim=True)
+            s_out = [net(torch.cat(glob))] + [net(torch.cat(loc))]
             s_logp = [v / self.student_temp for v in s_out[0].chunk(2)] + [v / self.student_temp for v in s_out[1].chunk(4)]
             total, terms = 0.0, 0
             for ti, tp in enumerate(t_prob):
@@ -100,19 +104,28 @@ class DinoRecipe(RecipeConfig):
                         continue
                     total = total + (-tp * F.log_softmax(sl, -1)).sum(-1).mean()
                     terms += 1
-            ent = -(t_prob[0] * (t_prob[0] + 1e-9).log()).sum(-1).mean()
-            return total / terms, {"teacher_entropy": ent.detach()}
+            # Cross-entropy = teacher entropy + KL(teacher || student): the KL is what the student lowers
+            # (the entropy moves with centring and sharpening, so the loss itself need not fall early on).
+            ent = torch.stack([-(p * (p + 1e-9).log()).sum(-1).mean() for p in t_prob]).mean()
+            loss = total / terms
+            return loss, {"teacher_entropy": ent.detach(), "kl": (loss - ent).detach()}
 
         def ema(step):
-            m = 1 - (1 - 0.996) * (math.cos(math.pi * step / self.steps) + 1) / 2
+            m = 1 - (1 - self.teacher_momentum) * (math.cos(math.pi * step / self.steps) + 1) / 2
             with torch.no_grad():
                 for pt, ps in zip(teacher.parameters(), student.parameters()):
                     pt.mul_(m).add_(ps.detach(), alpha=1 - m)
 
         log = tr.run(loss_fn, after_step=ema)
+        # DINO's loss chases a moving target (teacher and centre), so its curve need not fall: the check that
+        # the student learned is its loss against the final teacher, trained vs its initial weights.
+        with torch.no_grad():
+            match = {k: float(loss_fn(self.steps, torch.Generator().manual_seed(7), net.eval(), update=False)[0])
+                     for k, net in (("initial", initial), ("trained", student))}
         out = Path(out)
         teacher.backbone.save_pretrained(str(out), safe_serialization=True)  # DINO ships the teacher
-        return {"steps": self.steps, "final_loss": log[-1]["loss"], "seconds": round(tr.seconds, 1), "log": log}
+        return {"steps": self.steps, "final_loss": log[-1]["loss"], "loss_vs_final_teacher": match,
+                "seconds": round(tr.seconds, 1), "log": log}
 
 
 RECIPES.register(DinoRecipe(name="dinov2-small"))

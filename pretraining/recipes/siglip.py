@@ -69,7 +69,7 @@ class SiglipRecipe(RecipeConfig):
         log = tr.run(loss_fn)
         trained = tr.final("vision")
         headless = SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False))
-        state = {k: v for k, v in trained.state_dict().items() if ".head." not in k}
+        state = {k: v for k, v in trained.state_dict().items() if not k.startswith("head.")}
         missing, unexpected = headless.load_state_dict(state, strict=False)
         if missing or unexpected:
             raise RuntimeError(f"siglip export: missing {missing}, unexpected {unexpected}")

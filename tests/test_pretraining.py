@@ -1,0 +1,283 @@
+"""Pretraining: the corpus is reproducible and disjoint from demos and evaluation starts, every recipe lowers
+its loss on tiny data and writes what the real loaders read, shipped weights load and match their cards,
+and the probe recovers a known linear map."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from bench.errors import UserError
+from bench.provenance import REPO_ROOT
+
+
+# -- the corpus --------------------------------------------------------------------------------------------
+@pytest.fixture
+def small_plan(monkeypatch):
+    from pretraining import corpus
+
+    monkeypatch.setattr(corpus, "PLAN", {"dmc": (4, 24), "metaworld": (3, 24), "pen": (3, 24), "relocate": (3, 24)})
+    return corpus
+
+
+@pytest.mark.parametrize("task", ["reacher-easy", "drawer-open", "pen"])
+def test_corpus_is_reproducible_and_captioned(small_plan, task):
+    from bench.registry import TASKS
+
+    spec = TASKS.get(task)
+    a = small_plan.build_task_corpus(spec, 32)
+    b = small_plan.build_task_corpus(spec, 32)
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert a.captions == b.captions
+    assert a.frames.shape[1:] == (32, 32, 3) and a.frames.std() > 1.0  # real renders, not blank
+    names = {c[0] for c in a.captions}
+    assert names == {spec.prompt_name}
+    assert {c[1] for c in a.captions} == {spec.caption}
+    assert all(c[2] for c in a.captions), "every frame gets a state phrase"
+    # Splits partition the frames, by rollout.
+    parts = [a.split(k) for k in ("train", "val", "test")]
+    assert sorted(np.concatenate(parts).tolist()) == list(range(len(a.frames)))
+    assert not set(a.rollout[parts[0]]) & set(a.rollout[parts[2]])
+
+
+def test_corpus_seeds_are_disjoint_from_demos_and_evaluation(small_plan):
+    from bench.profiles import PROFILES
+    from suites.demos import load_demos
+
+    n_max = max(n for n, _ in small_plan.PLAN.values())
+    corpus_seeds = set(range(small_plan.CORPUS_SEED, small_plan.CORPUS_SEED + 100))
+    for task in small_plan.TASK_NAMES:
+        assert not corpus_seeds & {e.seed for e in load_demos(task).episodes}
+    for prof in PROFILES.values():
+        episodes = max(prof.eval_episodes.values())
+        assert not corpus_seeds & set(range(prof.eval_seed, prof.eval_seed + episodes)), prof.name
+    assert n_max < 100
+
+
+def test_state_phrases_follow_the_state():
+    from pretraining.captions import MetaWorldPhrases, adroit_phrase
+
+    obs = np.zeros(39, np.float32)
+    obs[3] = 1.0
+    obs[4:7] = (0.0, 0.7, 0.1)
+    drawer = MetaWorldPhrases("drawer-open", obs)
+    assert "the gripper is open" in drawer(obs) and "the drawer is closed" in drawer(obs)
+    opened = obs.copy()
+    opened[3], opened[5] = 0.0, 0.55  # handle pulled 15 cm towards the robot, gripper shut
+    assert "the gripper is closed" in drawer(opened) and "the drawer is open" in drawer(opened)
+    reloc = np.zeros(39, np.float32)
+    reloc[30:33] = 0.5
+    assert "far from the ball" in adroit_phrase("relocate", reloc)
+
+
+def test_tokenizer_folder_matches_open_clip(tmp_path):
+    from transformers import CLIPTokenizer
+
+    from bench.registry import TASKS
+    from encoders.text import OpenClipBPE
+    from pretraining.tokenizer import write_tokenizer
+
+    write_tokenizer(tmp_path)
+    hf, oc = CLIPTokenizer.from_pretrained(str(tmp_path)), OpenClipBPE()
+    texts = [t.caption for t in TASKS] + [t.prompt_name for t in TASKS] + [
+        "walker walk: the walker is upright, standing tall, walking forward", "the gripper is closed, the drawer is open"]
+    for t in texts:
+        assert hf(t, add_special_tokens=False)["input_ids"] == oc.words(t), t
+
+
+# -- recipes on tiny data ------------------------------------------------------------------------------------
+def toy_pool(n: int = 48, size: int = 64):
+    """Frames with a coloured square on the left or the right; captions say which."""
+    from pretraining.data import Pool
+
+    g = np.random.default_rng(0)
+    frames = np.full((n, size, size, 3), 40, np.uint8)
+    caps = []
+    for i in range(n):
+        side = i % 2
+        x0 = 4 + side * (size // 2) + int(g.integers(0, 8))
+        y0 = int(g.integers(4, size - 20))
+        frames[i, y0:y0 + 16, x0:x0 + 16] = (220, 60 + 100 * side, 40)
+        word = "right" if side else "left"
+        caps.append([f"square {word}", f"A square sits on the {word}.", f"the square is {word}"])
+    return Pool(torch.from_numpy(frames), torch.zeros(n, dtype=torch.long), caps, torch.from_numpy(frames[:8]))
+
+
+def _first_last(log, key="loss"):
+    vals = [r[key] for r in log if key in r]
+    return float(np.mean(vals[:2])), float(np.mean(vals[-2:]))
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    """Every recipe run for a few steps on the toy pool into one weights root (sd15 reads clip's text tower)."""
+    from bench.commands.pretrain import order
+    from bench.registry import RECIPES
+
+    root = tmp_path_factory.mktemp("weights")
+    fast = {"clip-small": dict(steps=16, batch=16), "sd15-small": dict(steps=16, batch=16, vae_steps=16, vae_batch=8),
+            "vc1-small": dict(steps=16, batch=16), "dinov2-small": dict(steps=16, batch=8),
+            "siglip-small": dict(steps=16, batch=16)}
+    summaries = {}
+    pool = toy_pool()
+    for name in order(list(fast)):
+        cfg = dataclasses.replace(RECIPES.get(name), warmup=2, lr=2e-3, **fast[name])
+        summaries[name] = cfg.run(root / name, pool=pool)
+    return root, summaries
+
+
+def test_every_recipe_lowers_its_loss(tiny_weights):
+    _, summaries = tiny_weights
+    for name, s in summaries.items():
+        log = s["log"]
+        if name == "sd15-small":
+            first, last = _first_last([r for r in log if r["phase"] == "vae"], "l1")
+            assert last < first, f"{name} VAE L1 {first} -> {last}"
+            log = [r for r in log if r["phase"] == "unet"]
+        if name == "dinov2-small":  # its loss chases a moving teacher; the student must match the final one
+            m = s["loss_vs_final_teacher"]
+            assert m["trained"] < m["initial"], m
+            continue
+        first, last = _first_last(log)
+        assert last < first, f"{name}: loss {first} -> {last}"
+
+
+def test_recipe_outputs_load_through_the_real_loaders(tiny_weights):
+    from bench.build import FROZEN_ENCODER_SEED
+    from bench.config import override
+    from bench.registry import ENCODERS
+
+    root, _ = tiny_weights
+    frames = torch.from_numpy(toy_pool(4).frames.numpy())
+    settings = {"sd15": {"weights": str(root / "sd15-small")}, "sd-vae": {"weights": str(root / "sd15-small")},
+                "clip": {"weights": str(root / "clip-small")},
+                "vc1": {"weights": str(root / "vc1-small" / "vc1_small.pth"), "resize": 64, "crop": 64},
+                "dinov2-small": {"weights": str(root / "dinov2-small"), "resize": 64, "crop": 64},
+                "siglip": {"weights": str(root / "siglip-small")}}
+    for name, s in settings.items():
+        enc = override(ENCODERS.get(name), s).build("full", FROZEN_ENCODER_SEED)
+        ctx = enc.text.encode_text("") if enc.takes_context else None
+        with torch.no_grad():
+            out = enc.features(enc.prepare(frames), None if ctx is None else ctx.expand(4, -1, -1))
+        assert out.shape[0] == 4 and torch.isfinite(out).all(), name
+    sd = override(ENCODERS.get("sd15"), settings["sd15"]).build("full", 0)
+    cfg = json.loads((root / "sd15-small" / "vae" / "config.json").read_text())
+    assert sd.scaling_factor == pytest.approx(cfg["scaling_factor"]) and sd.scaling_factor != 0.18215
+
+
+def test_resumed_recipe_equals_uninterrupted(tmp_path, monkeypatch):
+    """Kill after step 6 (simulated by a short first run on the same workdir), resume to 12: same weights."""
+    from bench.registry import RECIPES
+
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-a"))
+    base = dataclasses.replace(RECIPES.get("vc1-small"), steps=12, batch=8, warmup=2)
+    pool = toy_pool()
+    base.run(tmp_path / "a" / "vc1-small", pool=pool)
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-b"))
+    short = dataclasses.replace(base, steps=6)
+    from pretraining.trainer import Trainer
+
+    # The first 6 steps of a 12-step run: a 12-step trainer stopped early writes the same checkpoint.
+    orig = Trainer.run
+
+    def stop_at_6(self, loss_fn, after_step=None):
+        steps, self.steps = self.steps, 6
+        self.ckpt_every = 6
+        try:
+            return orig(self, loss_fn, after_step)
+        finally:
+            self.steps = steps
+
+    monkeypatch.setattr(Trainer, "run", stop_at_6)
+    base.run(tmp_path / "b" / "vc1-small", pool=pool)
+    monkeypatch.setattr(Trainer, "run", orig)
+    base.run(tmp_path / "b" / "vc1-small", pool=pool)
+    a = torch.load(tmp_path / "a" / "vc1-small" / "vc1_small.pth", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "vc1-small" / "vc1_small.pth", weights_only=True)["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    assert short.steps == 6
+
+
+# -- shipped weights ----------------------------------------------------------------------------------------
+SHIPPED = ["clip-small", "sd15-small", "vc1-small", "dinov2-small", "siglip-small"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_weights_match_their_cards(name):
+    from pretraining.weights import WEIGHTS_ROOT, verify_folder
+
+    folder = WEIGHTS_ROOT / name
+    assert (folder / "card.json").is_file(), f"weights/{name} is not committed: run `bench pretrain {name}`"
+    verify_folder(folder)
+    card = json.loads((folder / "card.json").read_text())
+    assert card["files"] and card["recipe"]["name"] == name and card["summary"]
+
+
+def test_shipped_weights_size_budget():
+    from pretraining.weights import WEIGHTS_ROOT
+
+    total = sum(p.stat().st_size for p in WEIGHTS_ROOT.rglob("*") if p.is_file())
+    assert total <= 50 * 2 ** 20, f"weights/ holds {total / 2 ** 20:.1f} MiB"
+
+
+def test_corrupted_weights_name_the_file_and_the_fix(tmp_path):
+    from bench.config import override
+    from bench.registry import ENCODERS
+    from pretraining.weights import WEIGHTS_ROOT
+
+    copy = tmp_path / "dinov2-small"
+    shutil.copytree(WEIGHTS_ROOT / "dinov2-small", copy)
+    with open(copy / "model.safetensors", "r+b") as f:
+        f.seek(200)
+        f.write(b"\x00" * 16)
+    cfg = override(ENCODERS.get("dinov2-small"), {"weights": str(copy)})
+    with pytest.raises(UserError) as e:
+        cfg.build("full", 0)
+    assert "model.safetensors" in e.value.problem and "bench pretrain dinov2-small" in e.value.fix
+    (copy / "model.safetensors").unlink()
+    with pytest.raises(UserError) as e:
+        cfg.build("full", 0)
+    assert "model.safetensors" in str(e.value.problem)
+
+
+def test_small_profile_resolves_to_shipped_weights():
+    from bench.build import resolve_run
+
+    cfg = resolve_run("pen", "orca", 0, "small")
+    assert cfg.encoder.weights == "weights/sd15-small"  # relative: the same record on every clone
+    assert cfg.encoder.weights_setting() == str(REPO_ROOT / "weights" / "sd15-small")
+    assert cfg.overrides() == {}
+
+
+# -- the probe ----------------------------------------------------------------------------------------------
+def test_probe_recovers_a_known_linear_map():
+    from bench.probe import probe_scores
+
+    g = np.random.default_rng(0)
+    w = g.normal(size=(40, 5))
+    x = {k: g.normal(size=(n, 40)) for k, n in (("train", 300), ("val", 100), ("test", 100))}
+    y = {k: v @ w + 0.05 * g.normal(size=(len(v), 5)) for k, v in x.items()}
+    assert probe_scores(x, y)["r2"] > 0.98
+    noise = {k: g.normal(size=(len(v), 5)) for k, v in x.items()}
+    assert probe_scores(x, noise)["r2"] < 0.05
+
+
+def test_random_twin_differs_but_keeps_shapes():
+    from bench.probe import randomize
+    from pretraining.recipes.mae import build_encoder
+
+    a = build_encoder()
+    before = {k: v.clone() for k, v in a.state_dict().items()}
+    randomize(a, 0)
+    after = a.state_dict()
+    assert before.keys() == after.keys()
+    assert all(before[k].shape == after[k].shape for k in before)
+    assert not torch.equal(before["pos_embed"], after["pos_embed"])
+    assert not torch.equal(before["blocks.0.attn.qkv.weight"], after["blocks.0.attn.qkv.weight"])
