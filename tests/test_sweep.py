@@ -245,3 +245,5 @@ def test_cli_sweep_errors(tmp_path, capsys):
     assert "unknown launcher 'kubernetes'" in capsys.readouterr().err
     assert main(["sweep", "table1", "--methods", "orcaa", "--results-dir", str(tmp_path), "--dry-run"]) == 2
     assert "did you mean 'orca'" in capsys.readouterr().err
+    assert main(["sweep", "table1", "--jobs", "0", "--results-dir", str(tmp_path), "--dry-run"]) == 2
+    assert "bad --jobs 0" in capsys.readouterr().err

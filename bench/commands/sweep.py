@@ -51,7 +51,11 @@ def run(args) -> int:
     from bench.profiles import get_profile
     from bench.sweep import RayOptions, SlurmOptions, logging_overrides, parse_list, sweep
 
+    from bench.errors import UserError
+
     profile = get_profile(args.profile)
+    if args.jobs is not None and args.jobs < 1:
+        raise UserError(f"bad --jobs {args.jobs}", "give --jobs 1 or more (default: the CPU cores)")
     overrides = collect_overrides(args)
     overrides.update(logging_overrides(args.tensorboard, args.wandb, args.wandb_project, args.wandb_entity))
     summary = sweep(
