@@ -111,6 +111,14 @@ def condition_key(condition, probe: torch.Tensor) -> dict:
             "prepared_shape": list(prepared.shape[1:]) if prepared is not None else None}
 
 
+def condition_prepare_key(cfg, condition, frames_id: dict, probe: torch.Tensor) -> dict:
+    """The key of a condition's ``prepare`` stage (ORCA: its visual encoder's features of each frame): the
+    frames and the condition alone, never the SD encoder's settings, so ORCA's timestep and layer
+    ablations share them."""
+    return {"frames": frames_id, "stage": "condition.prepare", "condition": condition_key(condition, probe),
+            "model_size": cfg.profile.model_size, "precision": getattr(cfg.profile, "precision", "fp32")}
+
+
 def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
     """Feature maps of raw inputs (frames or states), conditioned when the encoder takes a context."""
     context = None
@@ -156,7 +164,7 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     if learnable:
         enc_inputs = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
         if condition is not None and condition.prepare(raw[:1]) is not None:
-            cond_key = {**base_key, "stage": "condition.prepare", "condition": condition_key(condition, raw[:1])}
+            cond_key = condition_prepare_key(cfg, condition, frames_id, raw[:1])
             cond_inputs = cache.get_or_compute_tensor(cond_key, lambda: _chunked(condition.prepare, raw, progress=label))
     else:
         ctx_key = condition_key(condition, raw[:1]) if condition is not None else None

@@ -153,3 +153,23 @@ def test_vae_latents_are_keyed_on_what_the_vae_sees():
     assert len(shared) == 1
     assert key("scr", {"encoder.image_size": 32}) not in shared
     assert key("scr", {"encoder.noise": "per-frame"}) in shared  # the noise comes after the VAE
+
+
+def test_condition_features_are_keyed_on_the_frames_and_the_condition_alone():
+    """ORCA's visual-prompt features (DINOv2 per frame) do not depend on the SD encoder's timestep or
+    layers: its ablations share them; another visual encoder does not."""
+    from bench.build import build_condition, build_encoder, resolve_run
+    from bench.data import condition_prepare_key
+    from bench.io import stable_hash
+
+    probe = torch.zeros(1, 64, 64, 3, dtype=torch.uint8)
+    frames_id = {"task": "hammer", "episodes": ["synthetic"]}
+    encoder = build_encoder(resolve_run("hammer", "scr", 0, "tiny"))
+
+    def key(method):
+        cfg = resolve_run("hammer", method, 0, "tiny")
+        condition = build_condition(cfg, encoder, lambda: probe)
+        return stable_hash(condition_prepare_key(cfg, condition, frames_id, probe))
+
+    assert key("orca") == key("orca-t100") == key("orca-down1")
+    assert key("orca-siglip") != key("orca")
