@@ -62,13 +62,14 @@ def _import_libero():
     pkg = Path(spec.submodule_search_locations[0]) / "libero"
     config_dir = home / "config"
     config = config_dir / "config.yaml"
-    if not config.exists():
-        import yaml
+    import yaml
 
+    text = yaml.safe_dump({"benchmark_root": str(pkg), "bddl_files": str(pkg / "bddl_files"),
+                           "init_states": str(pkg / "init_files"), "datasets": str(home / "datasets"),
+                           "assets": str(assets)})
+    if not config.exists() or config.read_text() != text:  # e.g. a venv that moved
         config_dir.mkdir(parents=True, exist_ok=True)
-        config.write_text(yaml.safe_dump({
-            "benchmark_root": str(pkg), "bddl_files": str(pkg / "bddl_files"),
-            "init_states": str(pkg / "init_files"), "datasets": str(home / "datasets"), "assets": str(assets)}))
+        config.write_text(text)
     # LIBERO reads its config from here at import (and prompts on stdin when the file is missing).
     os.environ["LIBERO_CONFIG_PATH"] = str(config_dir)
     # robosuite warns at import that it has no private macro file: it needs none here.
@@ -195,8 +196,9 @@ class LiberoEnv(TaskEnv):
     def step(self, action: np.ndarray):
         low, high = self._bounds
         action = np.clip(np.asarray(action, dtype=np.float64), low, high)
-        o, reward, _done, _info = self._env.step(action)
-        return self._obs(o), float(reward), StepInfo(success=bool(self._env._check_success()))
+        # LIBERO's step returns its goal check (``_check_success``, the BDDL predicates) as ``done``.
+        o, reward, done, _info = self._env.step(action)
+        return self._obs(o), float(reward), StepInfo(success=bool(done))
 
     # robosuite's Panda gripper integrates sign(action) into a command it keeps outside MuJoCo
     # (``gripper.current_action``): it is part of the state, so stepping on from a restored state is exact.
