@@ -260,3 +260,68 @@ def test_scripted_expert_solves_the_task(name):
                 if success or expert.phase() == "done":
                     break
             assert success, f"{name} seed {seed}: stopped in phase {expert.phase()!r}"
+
+
+def _libero_hdf5(path: Path, env, steps: int = 12, instruction: str | None = None, images=None) -> dict:
+    """A file in LIBERO's official demo layout, written from this env (frames stored in OpenGL row order,
+    as LIBERO's robosuite wrote them)."""
+    import json as _json
+
+    import h5py
+
+    spec = env.spec
+    expert = spec.make_expert(env)
+    obs = env.reset(0)
+    expert.reset(obs)
+    rec = {k: [] for k in ("states", "actions", "frames", "obs")}
+    for _ in range(steps):
+        rec["states"].append(env.raw.sim.get_state().flatten())
+        rec["frames"].append(env.render(128))
+        # The observation of exactly this state (robosuite samples its observables a substep early).
+        rec["obs"].append(env._state(env.raw._get_observations(force_update=True)))
+        a = expert.act(obs)
+        rec["actions"].append(a)
+        obs, _, _ = env.step(a)
+    frames = np.stack(rec["frames"])
+    o = np.stack(rec["obs"])
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = _json.dumps({"problem_name": "x", "language_instruction":
+                                                  instruction or spec.prompt_name})
+        data.attrs["env_args"] = _json.dumps({"type": 1})
+        data.attrs["macros_image_convention"] = "opengl"
+        g = data.create_group("demo_0")
+        g["actions"] = np.stack(rec["actions"])
+        g["states"] = np.stack(rec["states"])
+        g["rewards"] = np.zeros(steps)
+        g["dones"] = np.zeros(steps, np.uint8)
+        g["obs/agentview_rgb"] = frames[:, ::-1] if images is None else images
+        g["obs/joint_states"] = o[:, :7]
+        g["obs/gripper_states"] = o[:, 7:9]
+    return {"frames": frames, "obs": o}
+
+
+def test_import_libero_hdf5_keeps_upright_frames_and_recomputes_states(kitchen, tmp_path, monkeypatch):
+    from suites.cortexbench import load_imported
+    from suites.libero_import import import_hdf5
+
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "demos"))
+    ref = _libero_hdf5(tmp_path / "demo.hdf5", kitchen)
+    d = import_hdf5(tmp_path / "demo.hdf5", "libero-kitchen-3")
+    assert d.meta["image_flip"] == "flipud" and d.meta["episodes"] == 1
+    back = load_imported("libero-kitchen-3")
+    np.testing.assert_array_equal(back.arrays["images"], ref["frames"])
+    np.testing.assert_allclose(back.arrays["observations"], ref["obs"], atol=1e-6)
+    np.testing.assert_allclose(back.arrays["proprio"], ref["obs"][:, :9], atol=1e-6)
+    assert back.arrays["lengths"].tolist() == [12]
+    from bench.cli import main
+
+    assert main(["demos", "import", str(tmp_path / "demo.hdf5"), "--task", "libero-kitchen-3"]) == 0
+
+    _libero_hdf5(tmp_path / "other.hdf5", kitchen, steps=2, instruction="put both moka pots on the stove")
+    with pytest.raises(UserError, match="not libero-kitchen-3"):
+        import_hdf5(tmp_path / "other.hdf5", "libero-kitchen-3")
+    noise = np.random.default_rng(0).integers(0, 255, (2, 128, 128, 3), dtype=np.uint8)
+    _libero_hdf5(tmp_path / "noise.hdf5", kitchen, steps=2, images=noise)
+    with pytest.raises(UserError, match="do not show"):
+        import_hdf5(tmp_path / "noise.hdf5", "libero-kitchen-3")

@@ -2,7 +2,7 @@
 
   bench demos [--suite dmc|metaworld|adroit|libero|all] [--task T] [--count N] [--force] [--workers W]
   bench demos --verify [--suite S] [--task T] [--episodes K]
-  bench demos import FILE --task TASK
+  bench demos import FILE --task TASK   (a CortexBench .pickle, or LIBERO's <task>_demo.hdf5)
 
 Generation runs each task's expert from seeds start, start+1, ... until ``count`` episodes pass the task's
 quality bar (a failing seed is skipped and recorded), one process per task (spawn), a progress bar each
@@ -205,7 +205,12 @@ def _import(args) -> int:
     names = [n for t in (args.task or []) for n in t.split(",") if n]
     if len(names) != 1:
         raise UserError("`bench demos import` needs exactly one --task", "bench demos import FILE --task TASK")
-    d = import_pickle(args.file, names[0])
+    if str(args.file).endswith((".hdf5", ".h5")):  # LIBERO's official demos (suites/libero_import.py)
+        from suites.libero_import import import_hdf5
+
+        d = import_hdf5(args.file, names[0])
+    else:
+        d = import_pickle(args.file, names[0])
     m = d.meta
     print(f"imported {m['episodes']} episodes ({int(d.lengths.sum())} steps, images {tuple(m['image_shape'])}) "
           f"for {names[0]} -> {imported_path(names[0])}")
