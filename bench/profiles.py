@@ -115,10 +115,12 @@ PROFILES: dict[str, Profile] = {
         name="paper",
         model_size="full",
         image_size=256,
-        demos={"dmc": 5, "metaworld": 5, "adroit": 2},
+        # LIBERO-Long (Table B): LIBERO's 50 human demonstrations per task (`bench demos import FILE.hdf5`;
+        # the scripted experts here store 10) and its 20 evaluation episodes.
+        demos={"dmc": 5, "metaworld": 5, "adroit": 2, "libero": 50},
         epochs=100,
         eval_every=10,
-        eval_episodes={"dmc": 10, "metaworld": 25, "adroit": 25},
+        eval_episodes={"dmc": 10, "metaworld": 25, "adroit": 25, "libero": 20},
         history=3,
         batch_size=256,
         lr=1e-3,
@@ -237,12 +239,12 @@ PROFILES["small"] = Profile(
     # "full": weights are loaded from disk through the real loaders (here: the small pretrained ones).
     model_size="full",
     image_size=64,
-    demos={"dmc": 5, "metaworld": 5, "adroit": 2},
+    demos={"dmc": 5, "metaworld": 5, "adroit": 2, "libero": 5},
     # Every method gets the same updates at the same batch (no upstream cap): sized by the learnable
     # conditions' step, which runs the U-Net forward and backward (README, "The small profile").
     epochs=30,
     eval_every=10,
-    eval_episodes={"dmc": 5, "metaworld": 10, "adroit": 10},
+    eval_episodes={"dmc": 5, "metaworld": 10, "adroit": 10, "libero": 10},
     history=3,
     batch_size=32,
     steps_per_epoch=20,

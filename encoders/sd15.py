@@ -282,8 +282,10 @@ def build_sd15_modules(model_size: str, seed: int = 0, folder: Path | None = Non
             vae = AutoencoderKL(**vae_cfg)
             unet = UNet2DConditionModel(**unet_cfg)
         return vae, unet
-    vae = AutoencoderKL.from_pretrained(str(folder), subfolder="vae")
-    unet = UNet2DConditionModel.from_pretrained(str(folder), subfolder="unet")
+    # low_cpu_mem_usage=False: what diffusers falls back to without `accelerate`, said explicitly so it does
+    # not print that notice on every load.
+    vae = AutoencoderKL.from_pretrained(str(folder), subfolder="vae", low_cpu_mem_usage=False)
+    unet = UNet2DConditionModel.from_pretrained(str(folder), subfolder="unet", low_cpu_mem_usage=False)
     return vae, unet
 
 

@@ -72,7 +72,8 @@ class SDVAEConfig(EncoderConfig):
                 vae = AutoencoderKL(**(VAE_TINY_CONFIG if model_size == "tiny" else VAE_FULL_CONFIG))
             return SDVAEEncoder(self, vae, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
         folder = self.locate()
-        return SDVAEEncoder(self, AutoencoderKL.from_pretrained(str(folder), subfolder="vae"), str(folder))
+        return SDVAEEncoder(self, AutoencoderKL.from_pretrained(str(folder), subfolder="vae",
+                                                                  low_cpu_mem_usage=False), str(folder))
 
 
 ENCODERS.register(SDVAEConfig(name="sd-vae"))

@@ -36,6 +36,10 @@ SKIP = {
                    "and `bench table table1`, are README commands run here",
     "make test": "the test suite itself",
     "bench perf": "times every encoder at tiny and full size: about 5 min on 2 cores",
+    "bench pretrain all": "trains every small backbone (about an hour on 2 cores); tests/test_pretraining.py runs "
+                          "each recipe for a few steps",
+    "bench probe": "probes 23 representations on 12 tasks (about 10 min); tests/test_pretraining.py checks the "
+                   "probe on a known linear map",
 }
 #: Placeholder -> value ("{tmp}": a fresh empty folder).  DIR is the default, the clone's own results/: its
 #: committed records are what a fresh clone's `bench run` finds (training is run by `bench eval --retrain`).
