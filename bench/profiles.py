@@ -129,6 +129,11 @@ PROFILES: dict[str, Profile] = {
         textual_inversion_steps=500,
         # SCR samples fresh noise for every image (sqrt(1 - abar_0) = 0.029 at t = 0).
         encoder_defaults={"noise": "per-frame"},
+        # Measured at full size on this AMX CPU (benchmarks/precision.py, results/perf/precision.json):
+        # VAE 4.4x, U-Net 2.6x, DINOv2 3.5-6x, ORCA's training step 2.2x faster than fp32, features at
+        # cosine >= 0.9998 to fp32 per layer (random weights).  Tiny stays fp32: its kernels are too small
+        # to gain and autocast's casts cost more than they save (tiny ORCA eval 13 -> 72 ms a frame).
+        precision="bf16",
     ),
     "tiny": Profile(
         name="tiny",

@@ -176,7 +176,8 @@ class SD15Encoder(Encoder):
         if size and tuple(x.shape[-2:]) != (size, size):
             x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
         x = x.to(next(self.vae.parameters()).dtype)
-        return self.vae.encode(x).latent_dist.mean * self.scaling_factor
+        # float32 out of a bf16 autocast too: the latents are cached, and noised in float32 (noisy_latents).
+        return (self.vae.encode(x).latent_dist.mean * self.scaling_factor).float()
 
     # -- noise -----------------------------------------------------------------------------------------
     def noise(self, latents: torch.Tensor) -> torch.Tensor:
@@ -194,8 +195,11 @@ class SD15Encoder(Encoder):
         return torch.stack(eps).to(latents.device, latents.dtype)
 
     def noisy_latents(self, latents: torch.Tensor) -> torch.Tensor:
+        """z_t in float32 whatever the latents' dtype: in bf16, 1 - abar_0 (8.5e-4) rounds to 0 or 2^-8, which
+        removes SCR's noise or doubles its scale (measured: cosine 0.979 to fp32 features instead of 0.9999)."""
         t = int(self.config.timestep)
-        abar = self.alphas_cumprod[t].to(latents.dtype)
+        latents = latents.float()
+        abar = self.alphas_cumprod[t].float()
         return abar.sqrt() * latents + (1.0 - abar).sqrt() * self.noise(latents)
 
     # -- U-Net block features --------------------------------------------------------------------------

@@ -65,3 +65,17 @@ def test_agent_features_run_in_the_agents_precision_and_return_float32():
     assert seen == [torch.bfloat16] and feats.dtype == torch.float32
     feats.sum().backward()  # the learnable condition gets float32 gradients through bf16 autocast
     assert cond.task_prompt.grad is not None and cond.task_prompt.grad.dtype == torch.float32
+
+
+def test_sd_noise_keeps_its_scale_for_bf16_latents():
+    """In bf16, 1 - abar_0 (8.5e-4) rounds to 0 or 2^-8: SCR's noise would vanish or double.  z_t is float32."""
+    cfg = resolve_run("pen", "scr", 0, "tiny")
+    enc = build_encoder(cfg)
+    z = torch.randn(2, 4, 8, 8, generator=torch.Generator().manual_seed(0)).to(torch.bfloat16)
+    zt = enc.noisy_latents(z)
+    assert zt.dtype == torch.float32
+    abar = enc.alphas_cumprod[0].double()
+    scale = (zt.double() - abar.sqrt() * z.double()) / enc.noise(z.float()).double()
+    assert torch.allclose(scale, (1 - abar).sqrt(), rtol=1e-3), scale.mean()
+    with autocast("bf16"):
+        assert enc.prepare(torch.zeros(1, 64, 64, 3, dtype=torch.uint8)).dtype == torch.float32
