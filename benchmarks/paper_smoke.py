@@ -101,7 +101,9 @@ def summarize(res: dict, full: dict, inversion_steps: int, eval_steps: int) -> d
         out["error"] = (rec.get("error") or {}).get("message") or res["log_tail"][-600:]
         return out
     per_frame = (t["seconds_features"] or 0) / frames
-    per_sample_epoch = (t["seconds_train"] or 0) / frames  # one epoch over the smoke's frames
+    tr = rec.get("train") or {}
+    trained = min(frames, (tr.get("steps_per_epoch") or 0) * (tr.get("batch_size") or 0)) or frames
+    per_sample_epoch = (t["seconds_train"] or 0) / trained  # the samples one smoke epoch trained on
     per_eval_step = (t["seconds_eval"] or 0) / eval_steps
     eval_steps_full = full["evaluations"] * full["eval_episodes"] * full["eval_steps"]
     hours = {"features": per_frame * full["frames"] / 3600,
