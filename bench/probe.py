@@ -1,10 +1,12 @@
 """What frozen features know: linear (ridge) probes from an encoder's features to the simulator state.
 
-Targets: the joint positions (qpos) of each held-out corpus frame, each dimension standardised on the probe's
-training frames (dimensions constant there are dropped); velocities are left out (one frame cannot show them).
+Targets: what one frame can show of the state (``target_columns``: DMC's observation without velocities,
+else the joint positions), each dimension standardised on the probe's training frames (dimensions constant
+there are dropped); velocities are left out (one frame cannot show them).
 Features: the encoder's dense map, average-pooled to at most ``POOL`` x ``POOL`` cells, flattened, standardised.
 Ridge strength: chosen on the validation rollouts from ``ALPHAS``; score: mean R^2 over dimensions on the test
-rollouts (pretraining/corpus.py's split: recipes never train on those rollouts).
+rollouts, each dimension's R^2 floored at 0 (``r2``) (pretraining/corpus.py's split: recipes never train on
+those rollouts).
 
 Every pretrained encoder is compared with its random twin: the same architecture and loader, every layer
 re-initialised by its own default init under a fixed seed.  SD gets two twins (random U-Net on the trained
@@ -21,7 +23,12 @@ import torch.nn.functional as F
 
 ALPHAS = tuple(10.0 ** k for k in range(-2, 6))
 POOL = 4
-TRAIN_FRAMES = 400
+#: Frames per task and split, evenly spaced over the split (the cost of a probe row is its frames' features).
+SPLIT_FRAMES = {"train": 300, "val": 100, "test": 150}
+
+
+def _spaced(idx: np.ndarray, n: int) -> np.ndarray:
+    return idx if len(idx) <= n else idx[np.linspace(0, len(idx) - 1, n).round().astype(int)]
 
 
 def ridge_fit_predict(xtr: np.ndarray, ytr: np.ndarray, xs: list[np.ndarray], alpha: float) -> list[np.ndarray]:
@@ -37,11 +44,13 @@ def ridge_fit_predict(xtr: np.ndarray, ytr: np.ndarray, xs: list[np.ndarray], al
 
 
 def r2(pred: np.ndarray, y: np.ndarray) -> float:
-    """Mean over dimensions of 1 - SSE / SST (targets are standardised on the training frames)."""
+    """Mean over dimensions of max(0, 1 - SSE / SST).  Floored at 0 per dimension: a dimension no frame can
+    show (a hinge angle that has wound past 2 pi, a ball position the training rollouts never varied) gives
+    a large negative R^2 for every representation alike, which would drown the differences that matter."""
     sse = ((pred - y) ** 2).sum(0)
     sst = ((y - y.mean(0)) ** 2).sum(0)
     ok = sst > 1e-12
-    return float(np.mean(1.0 - sse[ok] / sst[ok])) if ok.any() else float("nan")
+    return float(np.mean(np.clip(1.0 - sse[ok] / sst[ok], 0.0, None))) if ok.any() else float("nan")
 
 
 def probe_scores(feats: dict[str, np.ndarray], targets: dict[str, np.ndarray]) -> dict:
@@ -118,27 +127,40 @@ def backbone_rows() -> list[ProbeRow]:
 
 
 # -- running the probes ------------------------------------------------------------------------------------
-def qpos_dims(task: str) -> int:
+def target_columns(task: str):
+    """Which state numbers a single frame should show: DMC's own observation without its velocity entries
+    (DMC writes body angles as orientation cosines and drops the untracked root x, both of which raw qpos
+    has: an accumulated torso angle or a camera-tracked x position is not readable from a frame); elsewhere
+    the joint positions (qpos) -> ("obs", column indices) or ("qpos", nq)."""
     from bench.registry import TASKS
 
-    env = TASKS.get(task).make_env()
+    spec = TASKS.get(task)
+    env = spec.make_env()
     try:
+        if spec.suite == "dmc":
+            cols, i = [], 0
+            for key, arr in env._env.observation_spec().items():
+                n = int(np.prod(arr.shape)) if arr.shape else 1
+                if "velocity" not in key:
+                    cols += list(range(i, i + n))
+                i += n
+            return "obs", np.asarray(cols)
         model = getattr(env, "model", None) or env.raw.model
-        return int(model.nq)
+        return "qpos", int(model.nq)
     finally:
         env.close()
 
 
 def probe_frames(task: str, size: int = 64) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Frames and qpos targets of the probe's train (evenly spaced subsample), val and test splits."""
+    """Frames and state targets (``target_columns``) of the probe's train (evenly spaced subsample), val and
+    test splits."""
     from pretraining.corpus import load_task_corpus
 
     c = load_task_corpus(task, size)
-    nq = qpos_dims(task)
-    idx = {k: c.split(k) for k in ("train", "val", "test")}
-    tr = idx["train"]
-    idx["train"] = tr[np.linspace(0, len(tr) - 1, min(TRAIN_FRAMES, len(tr))).round().astype(int)]
-    return ({k: c.frames[v] for k, v in idx.items()}, {k: c.states[v, 1:1 + nq] for k, v in idx.items()})
+    kind, cols = target_columns(task)
+    target = c.obs[:, cols] if kind == "obs" else c.states[:, 1:1 + cols]
+    idx = {k: _spaced(c.split(k), n) for k, n in SPLIT_FRAMES.items()}
+    return {k: c.frames[v] for k, v in idx.items()}, {k: target[v].astype(np.float64) for k, v in idx.items()}
 
 
 def build_row_encoder(row: ProbeRow, profile, seed: int = 0):

@@ -10,8 +10,9 @@ def test_paper_profile_follows_the_protocol():
     p = get_profile("paper")
     assert (p.image_size, p.epochs, p.eval_every, p.history, p.batch_size, p.lr, p.compression_channels) == \
         (256, 100, 10, 3, 256, 1e-3, 48)
-    assert p.demos == {"dmc": 5, "metaworld": 5, "adroit": 2}
-    assert p.eval_episodes == {"dmc": 10, "metaworld": 25, "adroit": 25}
+    # LIBERO-Long: LIBERO's own 50 demonstrations per task and 20 evaluation episodes.
+    assert p.demos == {"dmc": 5, "metaworld": 5, "adroit": 2, "libero": 50}
+    assert p.eval_episodes == {"dmc": 10, "metaworld": 25, "adroit": 25, "libero": 20}
     assert p.eval_epochs() == list(range(10, 101, 10))
     assert p.model_size == "full"
 

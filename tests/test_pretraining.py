@@ -171,38 +171,43 @@ def test_recipe_outputs_load_through_the_real_loaders(tiny_weights):
 
 
 def test_resumed_recipe_equals_uninterrupted(tmp_path, monkeypatch):
-    """Kill after step 6 (simulated by a short first run on the same workdir), resume to 12: same weights."""
+    """A run killed right after its step-6 checkpoint and resumed gives the uninterrupted run's weights."""
     from bench.registry import RECIPES
-
-    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-a"))
-    base = dataclasses.replace(RECIPES.get("vc1-small"), steps=12, batch=8, warmup=2)
-    pool = toy_pool()
-    base.run(tmp_path / "a" / "vc1-small", pool=pool)
-    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-b"))
-    short = dataclasses.replace(base, steps=6)
     from pretraining.trainer import Trainer
 
-    # The first 6 steps of a 12-step run: a 12-step trainer stopped early writes the same checkpoint.
-    orig = Trainer.run
+    cfg = dataclasses.replace(RECIPES.get("vc1-small"), steps=12, batch=8, warmup=2)
+    pool = toy_pool()
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-a"))
+    cfg.run(tmp_path / "a" / "vc1-small", pool=pool)
 
-    def stop_at_6(self, loss_fn, after_step=None):
-        steps, self.steps = self.steps, 6
+    class Killed(Exception):
+        pass
+
+    orig_run, orig_save = Trainer.run, Trainer.save
+
+    def run_with_checkpoint_every_6(self, *a, **k):
         self.ckpt_every = 6
-        try:
-            return orig(self, loss_fn, after_step)
-        finally:
-            self.steps = steps
+        return orig_run(self, *a, **k)
 
-    monkeypatch.setattr(Trainer, "run", stop_at_6)
-    base.run(tmp_path / "b" / "vc1-small", pool=pool)
-    monkeypatch.setattr(Trainer, "run", orig)
-    base.run(tmp_path / "b" / "vc1-small", pool=pool)
+    def save_then_die(self):
+        orig_save(self)
+        if self.step == 6:
+            raise Killed
+
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache-b"))
+    monkeypatch.setattr(Trainer, "run", run_with_checkpoint_every_6)
+    monkeypatch.setattr(Trainer, "save", save_then_die)
+    with pytest.raises(Killed):
+        cfg.run(tmp_path / "b" / "vc1-small", pool=pool)
+    assert not (tmp_path / "b" / "vc1-small" / "vc1_small.pth").exists()
+    monkeypatch.setattr(Trainer, "run", orig_run)
+    monkeypatch.setattr(Trainer, "save", orig_save)
+    cfg.run(tmp_path / "b" / "vc1-small", pool=pool)  # resumes at step 6
     a = torch.load(tmp_path / "a" / "vc1-small" / "vc1_small.pth", weights_only=True)["model"]
     b = torch.load(tmp_path / "b" / "vc1-small" / "vc1_small.pth", weights_only=True)["model"]
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
-    assert short.steps == 6
 
 
 # -- shipped weights ----------------------------------------------------------------------------------------
@@ -252,7 +257,9 @@ def test_small_profile_resolves_to_shipped_weights():
 
     cfg = resolve_run("pen", "orca", 0, "small")
     assert cfg.encoder.weights == "weights/sd15-small"  # relative: the same record on every clone
-    assert cfg.encoder.weights_setting() == str(REPO_ROOT / "weights" / "sd15-small")
+    from pathlib import Path
+
+    assert Path(cfg.encoder.weights_setting()).resolve() == REPO_ROOT / "weights" / "sd15-small"
     assert cfg.overrides() == {}
 
 

@@ -107,6 +107,9 @@ def fresh_clone(tmp_path_factory) -> Path:
 def _env(clone: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(clone), PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
     env.pop("ORCA_QUIET", None)
+    # LIBERO's assets are assembled by `make setup` into the ignored .cache/libero of the tree it ran in; the
+    # copy carries no ignored files, so it reads this tree's (as a fresh clone reads its own after setup).
+    env.setdefault("ORCA_LIBERO_HOME", str(ROOT / ".cache" / "libero"))
     return env
 
 

@@ -68,7 +68,8 @@ def run(args) -> int:
         if a in summary and b in summary:
             k, n = probe.wins(summary, a, b)
             win_lines.append(f"- {a} beats {b} on {k} of {n} tasks")
-    caption = (f"Held-out R^2 of ridge probes to qpos (profile `{prof.name}`: small backbones pretrained here, "
+    caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
+               f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
                f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
                "Regenerate: `bench probe`.")
     write_text(out / "probe.md", probe.markdown(summary, tasks, caption) + "\n" + "\n".join(win_lines) + "\n")
