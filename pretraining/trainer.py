@@ -28,7 +28,7 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 class Trainer:
     def __init__(self, name: str, modules: dict[str, nn.Module], steps: int, lr: float, seed: int,
                  workdir: Path, weight_decay: float = 0.05, warmup: int = 50, ema: float = 0.0,
-                 ckpt_every: int = 100, log_every: int = 5):
+                 ckpt_every: int = 100, log_every: int = 5, identity: dict | None = None):
         self.name, self.modules, self.steps, self.seed = name, modules, int(steps), int(seed)
         self.workdir = Path(workdir)
         self.params = [p for m in modules.values() for p in m.parameters() if p.requires_grad]
@@ -37,6 +37,8 @@ class Trainer:
         self.ema_decay = ema
         self.ema = {k: copy.deepcopy(m).requires_grad_(False) for k, m in modules.items()} if ema else {}
         self.ckpt_every, self.log_every = ckpt_every, log_every
+        #: What the checkpoint must have been written under to be resumed (the recipe's settings).
+        self.identity = json.dumps(identity or {}, sort_keys=True, default=str)
         self.step = 0
         self.log: list[dict] = []
         self.seconds = 0.0
@@ -50,7 +52,7 @@ class Trainer:
         return {"step": self.step, "seconds": self.seconds, "opt": self.opt.state_dict(),
                 "modules": {k: m.state_dict() for k, m in self.modules.items()},
                 "ema": {k: m.state_dict() for k, m in self.ema.items()},
-                "log": json.dumps(self.log)}
+                "log": json.dumps(self.log), "identity": self.identity}
 
     def save(self) -> None:
         with atomic_path(self.ckpt_path) as tmp:
@@ -61,6 +63,8 @@ class Trainer:
             return False
         try:
             state = torch.load(self.ckpt_path, map_location="cpu", weights_only=True)
+            if state.get("identity", self.identity) != self.identity:
+                raise ValueError("written under other recipe settings")
             for k, m in self.modules.items():
                 m.load_state_dict(state["modules"][k])
             for k, m in self.ema.items():
@@ -69,8 +73,8 @@ class Trainer:
         except Exception as e:  # noqa: BLE001 - a truncated or foreign checkpoint: set aside, start over
             aside = self.ckpt_path.with_name(f"checkpoint.corrupt-{int(time.time())}.pt")
             self.ckpt_path.rename(aside)
-            print(f"pretrain {self.name}: unreadable checkpoint moved to {aside} ({type(e).__name__}); starting over",
-                  file=sys.stderr)
+            print(f"pretrain {self.name}: checkpoint unreadable or from other settings, moved to {aside} "
+                  f"({type(e).__name__}: {str(e)[:80]}); starting over", file=sys.stderr)
             return False
         self.step, self.seconds, self.log = int(state["step"]), float(state["seconds"]), json.loads(state["log"])
         print(f"pretrain {self.name}: resuming at step {self.step}/{self.steps}", file=sys.stderr)

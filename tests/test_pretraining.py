@@ -288,3 +288,17 @@ def test_random_twin_differs_but_keeps_shapes():
     assert all(before[k].shape == after[k].shape for k in before)
     assert not torch.equal(before["pos_embed"], after["pos_embed"])
     assert not torch.equal(before["blocks.0.attn.qkv.weight"], after["blocks.0.attn.qkv.weight"])
+
+
+def test_checkpoint_of_other_settings_is_set_aside(tmp_path, monkeypatch, capsys):
+    from bench.registry import RECIPES
+
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache"))
+    pool = toy_pool()
+    first = dataclasses.replace(RECIPES.get("vc1-small"), steps=4, batch=8, warmup=2)
+    first.run(tmp_path / "w" / "vc1-small", pool=pool)
+    second = dataclasses.replace(first, steps=6, lr=5e-4)  # other settings, same shapes
+    log = second.run(tmp_path / "w" / "vc1-small", pool=pool)["log"]
+    assert "from other settings" in capsys.readouterr().err
+    assert list((second.workdir()).glob("checkpoint.corrupt-*.pt"))
+    assert log[0]["step"] <= 5  # trained from step 0, not resumed at step 4

@@ -100,7 +100,7 @@ class MAERecipe(RecipeConfig):
             enc = build_encoder()
             dec = MAEDecoder(enc.patch_embed.num_patches, ENCODER["embed_dim"], ENCODER["patch_size"])
         tr = Trainer(self.name, {"encoder": enc, "decoder": dec}, self.steps, self.lr, self.seed, self.workdir(),
-                     warmup=self.warmup)
+                     warmup=self.warmup, identity=self.to_dict())
 
         def loss_fn(step, g):
             x = to_float(pool.frames[pool.batch(self.batch, g)])
