@@ -126,7 +126,7 @@ def add_inversion(methods: dict, inversion_steps: int, full: dict) -> None:
     per_step = max(extra, 0.0) / inversion_steps
     hours = tadp["extrapolated_full_run_hours_this_machine"]
     hours["textual inversion (once per task)"] = round(per_step * full["textual_inversion_steps"] / 3600, 2)
-    hours["total"] = round(hours["total"] + hours["textual inversion (once per task)"], 2)
+    hours["total"] = round(sum(v for k, v in hours.items() if k != "total"), 2)  # called after every method
     tadp["textual_inversion_seconds_per_step"] = round(per_step, 2)
 
 
