@@ -186,7 +186,10 @@ def test_table3_methods_are_registered_with_their_modes():
 
 # -- full-size counts against the paper (meta device) -----------------------------------------------------
 def test_full_size_counts_match_table3():  # ~6 s: SD 1.5 and ViT-L built on the meta device
-    ft = params.finetune_counts()
+    # The learnable encoder parameters of each fine-tuning row, counted from the model objects a run builds.
+    rows = {"scr_full": "scr-finetune", "scr_lora": "scr-lora", "vc1_full": "vc1-finetune",
+            "vc1_adapter": "vc1-roboadapter"}
+    ft = {k: params.method_counts(m)["learnable"] for k, m in rows.items()}
     got = {k: round(v / 1e6, 1) for k, v in ft.items()}
     assert got == {"scr_full": 346.7, "scr_lora": 4.6, "vc1_full": 302.3, "vc1_adapter": 18.0}, ft
     assert ft["scr_lora"] == 50 * 91_392  # rank x (per-rank cost of q,k,v,out over the 14 attentions)
