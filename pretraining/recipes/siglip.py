@@ -1,12 +1,11 @@
 """siglip-small: SigLIP's pairwise sigmoid loss on corpus (frame, caption) pairs.
 
 Image tower: transformers ``SiglipVisionModel`` (the class ``encoders/siglip.py`` loads), 64 px, patch 8, width
-128, 4 layers; the image embedding is the mean of its patch tokens (the tokens the harness reads as features)
-rather than SigLIP's attention-pooling head.  Text tower: ``SiglipTextModel`` of width 64 over
+128, 4 layers, with its attention-pooling head for training.  Text tower: ``SiglipTextModel`` of width 64 over
 CLIP's BPE ids (SigLIP's SentencePiece vocabulary cannot be downloaded here; the tokenizer does not change
 the objective).  Loss: -log sigmoid(z_ij * (t <x_i, y_j> + b)), z_ij = +1 for pairs with the same text, -1
-otherwise, t and b learned (init 10 and -10 as in SigLIP).  Shipped: the vision tower (config.json +
-model.safetensors, no pooling head), the layout ``SiglipVisionModel.from_pretrained`` reads.
+otherwise, t and b learned (init 10 and -10 as in SigLIP).  Shipped: the vision tower without its head
+(config.json + model.safetensors), the layout ``SiglipVisionModel.from_pretrained`` reads.
 """
 from __future__ import annotations
 
@@ -36,7 +35,7 @@ def sigmoid_loss(img, txt, t, b, same):
 
 @dataclass(frozen=True)
 class SiglipRecipe(RecipeConfig):
-    steps: int = 800
+    steps: int = 500
     batch: int = 64
     lr: float = 1e-3
     description: ClassVar[str] = ("siglip-small: SigLIP sigmoid pairwise loss on corpus (frame, caption) pairs; "
@@ -52,7 +51,7 @@ class SiglipRecipe(RecipeConfig):
         pool = self.pool(pool)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            vision = SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False))
+            vision = SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=True))
             text = SiglipTextModel(SiglipTextConfig(**TEXT))
         bias = nn.ParameterDict({"t": nn.Parameter(torch.tensor(math.log(10.0))), "b": nn.Parameter(torch.tensor(-10.0))})
         ids = TextIds()
@@ -63,15 +62,18 @@ class SiglipRecipe(RecipeConfig):
             idx = pool.batch(self.batch, g)
             texts = pool.texts(idx, g)
             x = normalise(random_resized_crop(to_float(pool.frames[idx]), 64, (0.6, 1.0), g), (0.5,) * 3, (0.5,) * 3)
-            # Mean of the patch tokens, not the attention-pooling head: the harness reads the patch tokens, and
-            # the head let the loss leave them untrained (the first recipe lost to its random twin on 8 of 12
-            # tasks in `bench probe`).
-            img = F.normalize(vision(pixel_values=x).last_hidden_state.mean(1), dim=-1)
+            img = F.normalize(vision(pixel_values=x).pooler_output, dim=-1)
             txt = F.normalize(text(input_ids=ids(texts)).pooler_output, dim=-1)
             return sigmoid_loss(img, txt, bias["t"].exp(), bias["b"], same_text(texts)), {}
 
         log = tr.run(loss_fn)
-        tr.final("vision").save_pretrained(str(Path(out)), safe_serialization=True)
+        trained = tr.final("vision")
+        headless = SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False))
+        state = {k: v for k, v in trained.state_dict().items() if not k.startswith("head.")}
+        missing, unexpected = headless.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise RuntimeError(f"siglip export: missing {missing}, unexpected {unexpected}")
+        headless.save_pretrained(str(Path(out)), safe_serialization=True)
         return {"steps": self.steps, "final_loss": log[-1]["loss"], "seconds": round(tr.seconds, 1), "log": log}
 
 
