@@ -79,7 +79,7 @@ def _phrase_fn(spec, env, first_obs):
     return lambda obs: captions.adroit_phrase(spec.name, obs)
 
 
-def _rollout(spec, env, demos, r: int, steps: int, rng: np.random.Generator):
+def _rollout(spec, env, demos, r: int, steps: int, size: int, rng: np.random.Generator):
     """One rollout -> list of (frame, state, obs, phrase) for the kept steps."""
     low, high = env.action_bounds
     span = (high - low).astype(np.float64)
@@ -114,7 +114,7 @@ def _rollout(spec, env, demos, r: int, steps: int, rng: np.random.Generator):
         else:
             a = np.asarray(act(t, obs), dtype=np.float64) + rng.normal(0.0, sigma, size=span.shape) * span / 2
         if t >= start and t % FRAME_EVERY == 0:
-            out.append((env.render(0), env.physics_state(), obs.state.copy(), phrase(obs.state)))
+            out.append((env.render(size), env.physics_state(), obs.state.copy(), phrase(obs.state)))
         obs, _, _ = env.step(np.clip(a, low, high))
     return out
 
@@ -130,9 +130,8 @@ def build_task_corpus(spec, size: int) -> TaskCorpus:
     frames, states, obs, rollout, caps = [], [], [], [], []
     env = spec.make_env()
     try:
-        env.render = _sized(env.render, size)
         for r in range(n_roll):
-            for frame, state, o, phrase in _rollout(spec, env, demos, r, steps, rng):
+            for frame, state, o, phrase in _rollout(spec, env, demos, r, steps, size, rng):
                 frames.append(frame)
                 states.append(state)
                 obs.append(o)
@@ -142,10 +141,6 @@ def build_task_corpus(spec, size: int) -> TaskCorpus:
         env.close()
     return TaskCorpus(spec.name, np.stack(frames), np.stack(states), np.stack(obs).astype(np.float32),
                       np.asarray(rollout), caps)
-
-
-def _sized(render, size):
-    return lambda _size=0: render(size)
 
 
 def load_task_corpus(task: str, size: int = 64, cache: DiskCache | None = None) -> TaskCorpus:
