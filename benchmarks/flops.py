@@ -20,7 +20,6 @@ Random full-size weights (speed does not depend on the values).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -34,6 +33,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from bench.precision import autocast  # noqa: E402
+from bench.io import write_json  # noqa: E402
 
 
 def best_seconds(fn, repeats: int, warmup: int = 1) -> float:
@@ -196,8 +196,7 @@ def main(argv=None) -> int:
             result["bf16_forward_backward_time_by_op"] = where_time_goes(fwd_bwd)
         say(f"bf16 fwd+bwd by op: {result['bf16_forward_backward_time_by_op']}")
     result["seconds"] = round(time.time() - t_start, 1)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.out, result)  # atomic: a killed benchmark never leaves half a result
     say(f"wrote {args.out} ({result['seconds']} s)")
     return 0
 

@@ -21,7 +21,6 @@ support (AMX / AVX512-BF16 flags) and the load average at the start are recorded
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -35,6 +34,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from bench.precision import autocast  # noqa: E402
+from bench.io import write_json  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -205,8 +205,7 @@ def main(argv=None) -> int:
     if args.tiny_bc:
         result["tiny_bc"] = tiny_bc(say)
     result["seconds"] = round(time.time() - t0, 1)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.out, result)  # atomic: a killed benchmark never leaves half a result
     say(f"wrote {args.out} ({result['seconds']} s)")
     return 0
 
