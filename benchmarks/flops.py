@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 from collections import defaultdict
@@ -34,17 +33,12 @@ import torch  # noqa: E402
 
 from bench.precision import autocast  # noqa: E402
 from bench.io import write_json  # noqa: E402
+from bench.perf import time_call  # noqa: E402
 
 
 def best_seconds(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    """Fastest of ``repeats`` timed calls (peak rates: the least disturbed call)."""
+    return time_call(fn, "cpu", warmup, repeats)[1]
 
 
 def matmul_peak(n: int, threads: tuple[int, ...], seconds: float = 1.0) -> dict:

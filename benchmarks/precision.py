@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ import torch  # noqa: E402
 
 from bench.precision import autocast  # noqa: E402
 from bench.io import write_json  # noqa: E402
+from bench.perf import time_call  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -49,14 +49,8 @@ def cpu_flags() -> list[str]:
 
 
 def seconds(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    """Median of ``repeats`` timed calls."""
+    return time_call(fn, "cpu", warmup, repeats)[0]
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> dict:
