@@ -109,6 +109,34 @@ def unet_module(unet, layer: str):
     return (unet.down_blocks if kind == "down" else unet.up_blocks)[int(idx)]
 
 
+def capture_blocks(unet, layers: tuple, run, stop_early: bool = True) -> dict[str, torch.Tensor]:
+    """{layer: output} of the unmodified U-Net's blocks, read by forward hooks while ``run()`` calls it; with
+    ``stop_early`` the forward stops after the last requested block (the rest never runs)."""
+    last = max(layers, key=_ORDER.__getitem__)
+    captured: dict[str, torch.Tensor] = {}
+
+    def make_hook(name):
+        def hook(module, args, output):
+            captured[name] = output[0] if isinstance(output, tuple) else output
+            if stop_early and name == last:
+                raise _StopForward
+
+        return hook
+
+    handles = [unet_module(unet, n).register_forward_hook(make_hook(n)) for n in layers]
+    try:
+        run()
+    except _StopForward:
+        pass
+    finally:
+        for h in handles:
+            h.remove()
+    missing = [n for n in layers if n not in captured]
+    if missing:  # only possible if diffusers changes its forward
+        raise RuntimeError(f"U-Net hooks did not fire for {missing}")
+    return {n: captured[n] for n in layers}
+
+
 def _frame_seed(noise_seed: int, latent: torch.Tensor) -> int:
     h = hashlib.blake2b(latent.detach().to("cpu", torch.float32).contiguous().numpy().tobytes(), digest_size=8,
                         key=str(int(noise_seed)).encode())
@@ -209,32 +237,9 @@ class SD15Encoder(Encoder):
         return self._unet_blocks(self.noisy_latents(latents), context, tuple(layers or self.layers))
 
     def _unet_blocks(self, z_t: torch.Tensor, context: torch.Tensor, layers: tuple, stop_early: bool = True):
-        last = max(layers, key=_ORDER.__getitem__)
-        captured: dict[str, torch.Tensor] = {}
-        handles = []
-
-        def make_hook(name):
-            def hook(module, args, output):
-                captured[name] = output[0] if isinstance(output, tuple) else output
-                if stop_early and name == last:
-                    raise _StopForward
-
-            return hook
-
-        for name in layers:
-            handles.append(unet_module(self.unet, name).register_forward_hook(make_hook(name)))
         t = torch.full((z_t.shape[0],), int(self.config.timestep), device=z_t.device, dtype=torch.long)
-        try:
-            self.unet(z_t, t, encoder_hidden_states=context.to(z_t.dtype), return_dict=False)
-        except _StopForward:
-            pass
-        finally:
-            for h in handles:
-                h.remove()
-        missing = [n for n in layers if n not in captured]
-        if missing:  # only possible if diffusers changes its forward
-            raise RuntimeError(f"U-Net hooks did not fire for {missing}")
-        return {n: captured[n] for n in layers}
+        return capture_blocks(self.unet, layers, lambda: self.unet(z_t, t, encoder_hidden_states=context.to(z_t.dtype),
+                                                                    return_dict=False), stop_early)
 
     def features(self, prepared: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         if context is None:

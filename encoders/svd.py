@@ -175,33 +175,12 @@ class SVDEncoder(Encoder):
                 "encoder_hidden_states": self.image_embeddings(prepared), "added_time_ids": time_ids}
 
     def block_outputs(self, prepared: torch.Tensor, layers=None) -> dict[str, torch.Tensor]:
-        """{layer: (B, C, h, w)} for frames in [0, 1]; the forward stops after the last requested block."""
-        from encoders.sd15 import _ORDER, _StopForward, unet_module
+        """{layer: (B * 1 frame, C, h, w)} for frames in [0, 1]; the forward stops after the last requested
+        block (SD 1.5's hooks: ``encoders.sd15.capture_blocks``)."""
+        from encoders.sd15 import capture_blocks
 
-        layers = tuple(layers or self.layers)
-        last = max(layers, key=_ORDER.__getitem__)
-        captured: dict[str, torch.Tensor] = {}
-
-        def make_hook(name):
-            def hook(module, args, output):
-                captured[name] = output[0] if isinstance(output, tuple) else output
-                if name == last:
-                    raise _StopForward
-
-            return hook
-
-        handles = [unet_module(self.unet, n).register_forward_hook(make_hook(n)) for n in layers]
-        try:
-            self.unet(**self.unet_inputs(prepared), return_dict=False)
-        except _StopForward:
-            pass
-        finally:
-            for h in handles:
-                h.remove()
-        missing = [n for n in layers if n not in captured]
-        if missing:  # only possible if diffusers changes its forward
-            raise RuntimeError(f"U-Net hooks did not fire for {missing}")
-        return {n: captured[n] for n in layers}  # (B * 1 frame, C, h, w)
+        inputs = self.unet_inputs(prepared)
+        return capture_blocks(self.unet, tuple(layers or self.layers), lambda: self.unet(**inputs, return_dict=False))
 
     def features(self, prepared: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         from encoders.sd15 import merge_block_maps
