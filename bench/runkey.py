@@ -13,6 +13,8 @@ is finished with ``current_ok_record``:
 """
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,8 +128,39 @@ def record_is_current(record: dict[str, Any], cfg) -> bool:
     then = record["config"]
     if set(now) != set(then):
         return False
+    if isinstance(now.get("profile"), dict) and isinstance(then.get("profile"), dict):
+        suite, used = cfg.task.suite, encoders_used(cfg)
+        now, then = ({**c, "profile": profile_view(c["profile"], suite, used)} for c in (now, then))
     sections = {"profile": cfg.profile, "encoder": cfg.encoder, "condition": cfg.condition, "method": cfg.method}
     return all(_same_settings(now[k], then[k], sections.get(k)) for k in now)
+
+
+def encoders_used(cfg) -> set[str]:
+    """Registered encoder names a run builds: its own, and any a condition names (ORCA's visual encoder)."""
+    from bench.registry import ENCODERS
+
+    names = set(ENCODERS.names())
+    used = {cfg.encoder.name}
+    for config in (cfg.condition, cfg.method):
+        for value in (dataclasses.asdict(config).values() if dataclasses.is_dataclass(config) else ()):
+            if isinstance(value, str) and value in names:
+                used.add(value)
+    return used
+
+
+def profile_view(profile: dict[str, Any], suite: str, encoders: set[str]) -> dict[str, Any]:
+    """The part of a profile a run of ``suite`` with ``encoders`` depends on: per-suite entries of its own
+    suite only and settings of its own encoders only, so adding a suite or an encoder to a profile leaves
+    every other run's record current."""
+    from bench.profiles import SUITE_FIELDS
+
+    view = dict(profile)
+    for key in SUITE_FIELDS:
+        if isinstance(view.get(key), dict):
+            view[key] = {s: v for s, v in view[key].items() if s == suite}
+    if isinstance(view.get("encoder_settings"), dict):
+        view["encoder_settings"] = {n: v for n, v in view["encoder_settings"].items() if n in encoders}
+    return view
 
 
 def _same_settings(now: Any, then: Any, config: Any) -> bool:

@@ -169,3 +169,31 @@ def test_a_record_made_with_other_settings_is_stale(oracle_record, tmp_path):
     plain["profile"]["epochs"] += 1
     spec.path().write_text(json.dumps({**stale, "config": plain, "overrides": {}, "profile": "tiny"}))
     assert not sw._has_ok_record(spec)
+
+
+def test_only_the_runs_own_suite_and_encoders_decide_staleness(oracle_record):
+    """A profile that gains another suite's entries or another encoder's settings (LIBERO added to tiny,
+    Theia's weights added to small) leaves every other run's record current; its own suite's entry or its
+    own encoder's settings changing makes it stale."""
+    import copy
+
+    from bench.runner import record_is_current
+
+    _, rec = oracle_record
+    cfg = resolve_run("drawer-open", "state-oracle", 0, "tiny", SMALL)
+    record = read_record(rec["_path"])
+    grown = copy.deepcopy(record)
+    grown["config"]["profile"]["eval_episodes"]["libero"] = 7
+    grown["config"]["profile"]["encoder_settings"]["theia"] = {"weights": "weights/theia-small"}
+    assert record_is_current(grown, cfg), "another suite's or encoder's entry changed"
+    own = copy.deepcopy(record)
+    own["config"]["profile"]["eval_episodes"]["metaworld"] += 1
+    assert not record_is_current(own, cfg)
+    own = copy.deepcopy(record)
+    own["config"]["profile"]["encoder_settings"]["state"] = {"weights": "elsewhere"}
+    assert not record_is_current(own, cfg)
+
+    orca = resolve_run("drawer-open", "orca", 0, "small")
+    from bench.runkey import encoders_used
+
+    assert {"sd15", "dinov2-base"} <= encoders_used(orca), "ORCA's visual encoder's settings count"
