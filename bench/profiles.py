@@ -139,7 +139,9 @@ PROFILES: dict[str, Profile] = {
         name="tiny",
         model_size="tiny",
         image_size=64,
-        demos={"dmc": 5, "metaworld": 5, "adroit": 2},
+        # LIBERO: one scripted 600-step demonstration per task (600 frames to render, ~70 s a task on this
+        # 2-core machine under load, cached after the first run).
+        demos={"dmc": 5, "metaworld": 5, "adroit": 2, "libero": 1},
         # Budgets sized so `make table1` (8 methods x 10 tasks x 3 seeds = 240 runs) fits in 15 minutes on
         # a 2-core CPU (README, "Speed").  Evaluation is the hot path: a lockstep step costs a render plus an
         # encoder call at batch 1 (~6 ms for the traced tiny SD U-Net + VAE), so tiny evaluates once, at
@@ -147,9 +149,12 @@ PROFILES: dict[str, Profile] = {
         # the paper's.  `--set profile.eval_horizon={}` (etc.) restores any part of the protocol.
         epochs=10,
         eval_every=10,
-        eval_episodes={"dmc": 1, "metaworld": 1, "adroit": 3},
-        # The experts solve the MetaWorld tasks in 60-110 steps (one bin-picking demo: 208).
-        eval_horizon={"dmc": 200, "metaworld": 150},
+        eval_episodes={"dmc": 1, "metaworld": 1, "adroit": 3, "libero": 1},
+        # The experts solve the MetaWorld tasks in 60-110 steps (one bin-picking demo: 208).  A LIBERO step
+        # with its 64 px frame costs ~160 ms here (physics at 500 Hz + the scene's render; measured under
+        # load), so 150 steps are ~25 s an episode; LIBERO's experts succeed at steps 118-161 (STUDY-1),
+        # 244-327 (LIVING-1) and 269-275 (KITCHEN-3), so a tiny LIBERO cell checks the pipeline only.
+        eval_horizon={"dmc": 200, "metaworld": 150, "libero": 150},
         history=3,
         # The compression conv's forward and backward dominate a step (~5 ms at batch 64 on one core).
         batch_size=32,
