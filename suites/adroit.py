@@ -15,9 +15,8 @@ import numpy as np
 
 from bench.errors import UserError
 from bench.registry import TASKS
-from suites.base import Expert, Obs, StepInfo, TaskEnv, TaskSpec
+from suites.base import Expert, MujocoTaskEnv, TaskEnv, TaskSpec
 from suites.mppi import MPCExpert, PlannerSettings, PlanningModel, Problem, SensorRequest
-from suites.render import CameraFrames, physics_state, set_physics_state
 
 
 #: The notice gymnasium-robotics 1.2.1-1.4.2 prints to stderr when imported (via farama_notifications):
@@ -49,69 +48,27 @@ def _make_gym(env_id: str):
     return gym.make(env_id).unwrapped
 
 
-class AdroitEnv(TaskEnv):
+class AdroitEnv(MujocoTaskEnv):
+    # gymnasium leaves positions one physics substep stale after a step.
+    forward_before_render = True
+
     def __init__(self, spec: "AdroitTask"):
-        import mujoco
-
-        self.spec = spec
+        super().__init__(spec)
         self._env = _make_gym(spec.env_id)
-        u = self._env
-        self.action_dim = int(u.action_space.shape[0])
-        self._bounds = (np.full(self.action_dim, -1.0, np.float32), np.full(self.action_dim, 1.0, np.float32))
-        self.state_dim = int(u.observation_space.shape[0])
-        self.proprio_dim = spec.proprio_dim
-        if mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, spec.camera) < 0:
-            raise RuntimeError(f"{spec.name}: camera {spec.camera!r} is not in the installed model")
-        self._frames: CameraFrames | None = None
+        n = int(self._env.action_space.shape[0])
+        self._set_action_bounds(np.full(n, -1.0), np.full(n, 1.0))
+        self.state_dim = int(self._env.observation_space.shape[0])
+        self.camera_id()
 
-    @property
-    def raw(self):
-        return self._env
+    def _reset(self, seed: int):
+        obs, _ = self._env.reset(seed=seed)
+        return obs
 
-    @property
-    def model(self):
-        return self._env.model
-
-    @property
-    def data(self):
-        return self._env.data
-
-    @property
-    def action_bounds(self):
-        return self._bounds
-
-    def _obs(self, o) -> Obs:
-        o = np.asarray(o, dtype=np.float32)
-        return Obs(state=o, proprio=o[: self.proprio_dim].copy())
-
-    def reset(self, seed: int) -> Obs:
-        obs, _ = self._env.reset(seed=int(seed))
-        return self._obs(obs)
-
-    def step(self, action: np.ndarray):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    def _advance(self, action: np.ndarray):
         obs, reward, _terminated, _truncated, info = self._env.step(action)
-        return self._obs(obs), float(reward), StepInfo(success=bool(info.get("success", False)))
+        return obs, reward, info.get("success", False)
 
-    def physics_state(self) -> np.ndarray:
-        return physics_state(self.model, self.data)
-
-    def set_physics_state(self, state: np.ndarray) -> None:
-        set_physics_state(self.model, self.data, state)
-
-    def render(self, size: int) -> np.ndarray:
-        import mujoco
-
-        # gymnasium leaves positions one physics substep stale after a step; recompute them so a live frame
-        # equals one re-rendered from the stored state (forward does not change the dynamics that follow).
-        mujoco.mj_forward(self.model, self.data)
-        if self._frames is None:
-            self._frames = CameraFrames(self.model, self.data, self.spec.camera, self.spec.orientation)
-        return self._frames.render(size)
-
-    def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
+    def _close_sim(self) -> None:
         self._env.close()
 
 

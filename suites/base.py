@@ -3,6 +3,8 @@
 ``TaskSpec`` is the registered, typed description of a task (camera, horizon, proprio slice, metric rule,
 expert settings).  ``TaskEnv`` is the thin simulator interface the rest of the harness uses: it exposes the
 full physics state, so demonstrations are stored as states and frames can be re-rendered at any size.
+``MujocoTaskEnv`` is that interface's shared implementation over one MuJoCo (model, data); a suite
+supplies only how its simulator is reached, reset and stepped.
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import numpy as np
+
+from suites.render import CameraFrames, physics_state, set_physics_state
 
 
 @dataclass
@@ -68,6 +72,121 @@ class TaskEnv(abc.ABC):
 
     def __exit__(self, *exc):
         self.close()
+
+
+class MujocoTaskEnv(TaskEnv):
+    """The plumbing every suite shares: observation packing (float32 state, proprio = its leading
+    ``spec.proprio_dim`` entries), action clipping to the bounds, physics state get/set
+    (suites.render.physics_state), frames from the task's camera and orientation (suites.render.CameraFrames,
+    made on first use), close.
+
+    A suite implements ``_reset`` (seeding; returns the simulator's raw observation) and ``_advance`` (one
+    control step: raw observation, reward, success).  It overrides ``model`` / ``data`` where its MuJoCo
+    structs are not ``env.model`` / ``env.data``, ``_state`` where the raw observation is not already the
+    state vector, ``lod_xml`` to render small frames from decimated meshes, ``_close_sim`` to release the
+    simulator, and sets ``forward_before_render`` where positions are stale after a step.  Its constructor
+    calls ``super().__init__(spec)``, builds the simulator as ``self._env``, calls ``_set_action_bounds``
+    and sets ``state_dim``.
+    """
+
+    #: Recompute positions (mj_forward) before a frame, for simulators that leave them one physics substep
+    #: stale after a step: a live frame then equals one re-rendered from the stored state (a forward pass
+    #: does not change the dynamics that follow).
+    forward_before_render: ClassVar[bool] = False
+
+    def __init__(self, spec: "TaskSpec"):
+        self.spec = spec
+        self.proprio_dim = spec.proprio_dim
+        self._env: Any = None
+        self._frames: CameraFrames | None = None
+
+    # -- what a suite supplies -------------------------------------------------------------------------
+    @property
+    def model(self):
+        """The simulator's ``mujoco.MjModel`` (default: gymnasium's MujocoEnv layout, ``env.model``)."""
+        return self._env.model
+
+    @property
+    def data(self):
+        """The simulator's ``mujoco.MjData`` (default: ``env.data``)."""
+        return self._env.data
+
+    @abc.abstractmethod
+    def _reset(self, seed: int) -> Any:
+        """Reset the simulator to the start this seed gives; returns its raw observation."""
+
+    @abc.abstractmethod
+    def _advance(self, action: np.ndarray) -> tuple[Any, float, bool]:
+        """One control step with an action already clipped (float64): (raw observation, reward, success)."""
+
+    def _state(self, raw: Any) -> np.ndarray:
+        """The state observation vector in a raw observation (default: the raw observation is that vector)."""
+        return raw
+
+    def lod_xml(self) -> str | None:
+        """The XML the model was compiled from, for suites whose small frames render decimated meshes
+        (suites.mesh_lod); None renders the simulator's own model at every size."""
+        return None
+
+    def _close_sim(self) -> None:
+        """Release the simulator (after the renderers are closed)."""
+
+    # -- shared ----------------------------------------------------------------------------------------
+    @property
+    def raw(self):
+        """The suite's own env object (its extra fields: MetaWorld's ``fullpath``, Adroit's ``act_mean``...)."""
+        return self._env
+
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._bounds
+
+    def _set_action_bounds(self, low, high) -> None:
+        self._bounds = (np.array(low, dtype=np.float32), np.array(high, dtype=np.float32))
+        self.action_dim = int(self._bounds[0].shape[0])
+
+    def camera_id(self) -> int:
+        """The task camera's id in the model; a camera the installed model lacks is an error."""
+        import mujoco
+
+        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, self.spec.camera)
+        if cam < 0:
+            raise RuntimeError(f"{self.spec.name}: camera {self.spec.camera!r} is not in the installed model")
+        return cam
+
+    def _obs(self, raw: Any) -> Obs:
+        s = np.asarray(self._state(raw), dtype=np.float32)
+        return Obs(state=s, proprio=s[: self.proprio_dim].copy())
+
+    def reset(self, seed: int) -> Obs:
+        return self._obs(self._reset(int(seed)))
+
+    def step(self, action: np.ndarray) -> tuple[Obs, float, StepInfo]:
+        low, high = self._bounds
+        raw, reward, success = self._advance(np.clip(np.asarray(action, dtype=np.float64), low, high))
+        return self._obs(raw), float(reward), StepInfo(success=bool(success))
+
+    def physics_state(self) -> np.ndarray:
+        return physics_state(self.model, self.data)
+
+    def set_physics_state(self, state: np.ndarray) -> None:
+        set_physics_state(self.model, self.data, state)
+
+    def render(self, size: int) -> np.ndarray:
+        if self.forward_before_render:
+            import mujoco
+
+            mujoco.mj_forward(self.model, self.data)
+        if self._frames is None:
+            self._frames = CameraFrames(self.model, self.data, self.spec.camera, self.spec.orientation,
+                                        lod_xml=self.lod_xml())
+        return self._frames.render(size)
+
+    def close(self) -> None:
+        if self._frames is not None:
+            self._frames.close()
+            self._frames = None
+        self._close_sim()
 
 
 MetricRule = Literal["success_final", "success_steps", "return_div10"]

@@ -14,38 +14,32 @@ from typing import ClassVar
 import numpy as np
 
 from bench.registry import TASKS
-from suites.base import Expert, Obs, StepInfo, TaskEnv, TaskSpec
+from suites.base import Expert, MujocoTaskEnv, TaskEnv, TaskSpec
 from suites.mppi import MPCExpert, PlanningModel, Problem, SensorRequest
-from suites.render import CameraFrames, physics_state, set_physics_state
 
 
 def _flatten(observation) -> np.ndarray:
     return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in observation.values()])
 
 
-class DMCEnv(TaskEnv):
+class DMCEnv(MujocoTaskEnv):
     def __init__(self, spec: "DMCTask"):
         from suites.render import ensure_gl_backend
 
         ensure_gl_backend()  # dm_control loads Mesa's GL on import: triton first, or a later import segfaults
-        import mujoco
         from dm_control import suite
 
-        self.spec = spec
+        super().__init__(spec)
         # The harness owns the horizon: no time limit inside dm_control, so it never auto-resets.
         self._env = suite.load(spec.domain, spec.task, task_kwargs={"random": 0, "time_limit": float("inf")})
         self.physics = self._env.physics
         aspec = self._env.action_spec()
-        self._bounds = (aspec.minimum.astype(np.float32), aspec.maximum.astype(np.float32))
-        self.action_dim = int(aspec.shape[0])
+        self._set_action_bounds(aspec.minimum, aspec.maximum)
         self._env.reset()
         self.state_dim = int(_flatten(self._env.task.get_observation(self.physics)).shape[0])
-        self.proprio_dim = spec.proprio_dim
-        m = self.physics.model.ptr
-        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, spec.camera)
+        cam = self.camera_id()
         if cam != spec.camera_id:
             raise RuntimeError(f"{spec.name}: camera {spec.camera!r} has id {cam}, expected {spec.camera_id}")
-        self._frames: CameraFrames | None = None
 
     @property
     def model(self):
@@ -55,43 +49,20 @@ class DMCEnv(TaskEnv):
     def data(self):
         return self.physics.data.ptr
 
-    @property
-    def action_bounds(self):
-        return self._bounds
+    def _state(self, observation) -> np.ndarray:
+        return _flatten(observation)
 
-    def _obs(self, observation) -> Obs:
-        o = _flatten(observation).astype(np.float32)
-        return Obs(state=o, proprio=o[: self.proprio_dim].copy())
-
-    def reset(self, seed: int) -> Obs:
+    def _reset(self, seed: int):
         # dm_control draws the start state (and reacher's target) from task.random at reset.
-        self._env.task._random = np.random.RandomState(int(seed))
-        ts = self._env.reset()
-        return self._obs(ts.observation)
+        self._env.task._random = np.random.RandomState(seed)
+        return self._env.reset().observation
 
-    def step(self, action: np.ndarray):
-        low, high = self._bounds
-        action = np.clip(np.asarray(action, dtype=np.float64), low, high)
+    def _advance(self, action: np.ndarray):
         reward = 0.0
         for _ in range(self.spec.action_repeat):
             ts = self._env.step(action)
             reward += float(ts.reward or 0.0)
-        return self._obs(ts.observation), reward, StepInfo(success=False)
-
-    def physics_state(self) -> np.ndarray:
-        return physics_state(self.model, self.data)
-
-    def set_physics_state(self, state: np.ndarray) -> None:
-        set_physics_state(self.model, self.data, state)
-
-    def render(self, size: int) -> np.ndarray:
-        if self._frames is None:
-            self._frames = CameraFrames(self.model, self.data, self.spec.camera, self.spec.orientation)
-        return self._frames.render(size)
-
-    def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
+        return ts.observation, reward, False
 
 
 # ---------------------------------------------------------------------------------------------------------

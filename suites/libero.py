@@ -35,8 +35,7 @@ import numpy as np
 
 from bench.errors import UserError
 from bench.registry import TASKS
-from suites.base import Expert, Obs, StepInfo, TaskEnv, TaskSpec
-from suites.render import CameraFrames, physics_state, set_physics_state
+from suites.base import Expert, MujocoTaskEnv, Obs, TaskEnv, TaskSpec
 
 #: First evaluation seed of every profile (bench.profiles.Profile.eval_seed; a test checks they agree).
 EVAL_SEED_BASE = 100_000
@@ -109,10 +108,15 @@ def split_starts(full: np.ndarray, pruned: np.ndarray) -> tuple[np.ndarray, np.n
     return full[~taken], pruned
 
 
-class LiberoEnv(TaskEnv):
+class LiberoEnv(MujocoTaskEnv):
+    # After a step, body poses are those of the last substep's start (robosuite's controller runs forward
+    # every substep anyway).
+    forward_before_render = True
+
     def __init__(self, spec: "LiberoTask"):
         ll, ControlEnv = _import_libero()
-        self.spec = spec
+        super().__init__(spec)
+        self._wrapper = None
         root = Path(ll.__file__).parent
         bddl = root / "bddl_files" / "libero_10" / f"{spec.problem}.bddl"
         init = root / "init_files" / "libero_10" / spec.problem
@@ -129,24 +133,13 @@ class LiberoEnv(TaskEnv):
         if self._wrapper.language_instruction != spec.prompt_name:
             raise RuntimeError(f"{spec.name}: BDDL instruction {self._wrapper.language_instruction!r} "
                                f"is not {spec.prompt_name!r}")
-        low, high = self._env.action_spec
-        self._bounds = (np.asarray(low, np.float32), np.asarray(high, np.float32))
-        self.action_dim = int(low.shape[0])
-        self.proprio_dim = spec.proprio_dim
-        self._frames: CameraFrames | None = None
+        self._set_action_bounds(*self._env.action_spec)
         self._n_gripper = len(self._gripper_commands())
         self.state_dim = int(self._state(self._env._get_observations(force_update=True)).shape[0])
-        import mujoco
-
-        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, spec.camera) < 0:
-            raise RuntimeError(f"{spec.name}: camera {spec.camera!r} is not in the LIBERO model")
+        self.camera_id()
         # robosuite keeps collision geoms in group 0 and hides them from its renderer; MuJoCo's default
         # options draw group 0, so make them transparent (alpha 0 is not drawn; physics ignores rgba).
         self.model.geom_rgba[self.model.geom_group == 0, 3] = 0.0
-
-    @property
-    def raw(self):
-        return self._env
 
     @property
     def model(self):
@@ -156,10 +149,6 @@ class LiberoEnv(TaskEnv):
     def data(self):
         return self._env.sim.data._data
 
-    @property
-    def action_bounds(self):
-        return self._bounds
-
     @staticmethod
     def _state(o: dict) -> np.ndarray:
         # Proprioception first (joint angles, gripper fingers: LIBERO's policy inputs), then the end
@@ -168,10 +157,6 @@ class LiberoEnv(TaskEnv):
                  o["robot0_joint_vel"], o["robot0_gripper_qvel"], o["object-state"]]
         return np.concatenate([np.asarray(p, np.float64).ravel() for p in parts]).astype(np.float32)
 
-    def _obs(self, o: dict) -> Obs:
-        s = self._state(o)
-        return Obs(state=s, proprio=s[: self.proprio_dim].copy())
-
     def start_state(self, seed: int) -> np.ndarray:
         """The init state (time, qpos, qvel) an episode with this seed starts from."""
         seed = int(seed)
@@ -179,9 +164,9 @@ class LiberoEnv(TaskEnv):
             return self._eval_starts[(seed - EVAL_SEED_BASE) % len(self._eval_starts)]
         return self._demo_starts[seed % len(self._demo_starts)]
 
-    def reset(self, seed: int) -> Obs:
+    def _reset(self, seed: int) -> dict:
         saved = np.random.get_state()
-        np.random.seed(int(seed) % 2 ** 32)  # LIBERO's placement sampler draws from numpy's global generator
+        np.random.seed(seed % 2 ** 32)  # LIBERO's placement sampler draws from numpy's global generator
         try:
             self._wrapper.reset()
         finally:
@@ -191,14 +176,12 @@ class LiberoEnv(TaskEnv):
         self._wrapper.set_init_state(self.start_state(seed))
         for _ in range(SETTLE_STEPS):
             o, *_ = self._env.step(np.zeros(self.action_dim))
-        return self._obs(o)
+        return o
 
-    def step(self, action: np.ndarray):
-        low, high = self._bounds
-        action = np.clip(np.asarray(action, dtype=np.float64), low, high)
+    def _advance(self, action: np.ndarray):
         # LIBERO's step returns its goal check (``_check_success``, the BDDL predicates) as ``done``.
         o, reward, done, _info = self._env.step(action)
-        return self._obs(o), float(reward), StepInfo(success=bool(done))
+        return o, reward, done
 
     # robosuite's Panda gripper integrates sign(action) into a command it keeps outside MuJoCo
     # (``gripper.current_action``): it is part of the state, so stepping on from a restored state is exact.
@@ -215,31 +198,17 @@ class LiberoEnv(TaskEnv):
             i += n
 
     def physics_state(self) -> np.ndarray:
-        return np.concatenate([physics_state(self.model, self.data), self._gripper_commands()])
+        return np.concatenate([super().physics_state(), self._gripper_commands()])
 
     def set_physics_state(self, state: np.ndarray) -> None:
         state = np.asarray(state, dtype=np.float64)
-        set_physics_state(self.model, self.data, state[: len(state) - self._n_gripper])
+        super().set_physics_state(state[: len(state) - self._n_gripper])
         self._set_gripper_commands(state[len(state) - self._n_gripper:])
         # Predicates set the visual flags (the lit burner), then LIBERO applies them to the model.
         self._env._check_success()
         self._env._post_process()
 
-    def render(self, size: int) -> np.ndarray:
-        import mujoco
-
-        # After a step, body poses are those of the last substep's start; recompute them so a live frame
-        # equals one re-rendered from the stored state (robosuite's controller runs forward every substep
-        # anyway: the dynamics that follow do not change).
-        mujoco.mj_forward(self.model, self.data)
-        if self._frames is None:
-            self._frames = CameraFrames(self.model, self.data, self.spec.camera, self.spec.orientation)
-        return self._frames.render(size)
-
-    def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
-            self._frames = None
+    def _close_sim(self) -> None:
         if self._wrapper is not None:
             self._env.close()
             self._wrapper = None

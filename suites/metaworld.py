@@ -13,74 +13,41 @@ from typing import ClassVar
 import numpy as np
 
 from bench.registry import TASKS
-from suites.base import Expert, Obs, StepInfo, TaskEnv, TaskSpec
-from suites.render import CameraFrames, physics_state, set_physics_state
+from suites.base import Expert, MujocoTaskEnv, Obs, TaskEnv, TaskSpec
 
 
-class MetaWorldEnv(TaskEnv):
+class MetaWorldEnv(MujocoTaskEnv):
     def __init__(self, spec: "MetaWorldTask"):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
-        self.spec = spec
+        super().__init__(spec)
         self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{spec.env_name}-goal-observable"](seed=0)
         self._env.max_path_length = spec.horizon
-        low, high = self._env.action_space.low, self._env.action_space.high
-        self._bounds = (low.astype(np.float32), high.astype(np.float32))
-        self.action_dim = int(low.shape[0])
+        self._set_action_bounds(self._env.action_space.low, self._env.action_space.high)
         self.state_dim = int(self._env.observation_space.shape[0])
-        self.proprio_dim = spec.proprio_dim
-        self._frames: CameraFrames | None = None
-        self._last_obs: np.ndarray | None = None
+        self.camera_id()
 
-    @property
-    def raw(self):
-        return self._env
+    def lod_xml(self) -> str:
+        # Small frames render decimated robot meshes (vertex work dominates CPU rendering at 64 px).
+        return self._env.fullpath
 
-    @property
-    def action_bounds(self):
-        return self._bounds
-
-    def _obs(self, o: np.ndarray) -> Obs:
-        o = np.asarray(o, dtype=np.float32)
-        self._last_obs = o
-        return Obs(state=o, proprio=o[: self.proprio_dim].copy())
-
-    def reset(self, seed: int) -> Obs:
+    def _reset(self, seed: int):
         env = self._env
         # Draw object and goal positions from this episode's seed, not from numpy's global state.
         env._freeze_rand_vec = False
         env.seeded_rand_vec = True
-        env.seed(int(seed))
+        env.seed(seed)
         obs, _ = env.reset()
         # MetaWorld moves bodies and goal sites (model.body_pos / site_pos) after its last mj_forward at
         # reset: without this the first frame shows the previous episode's object positions.
         import mujoco
 
         mujoco.mj_forward(env.model, env.data)
-        return self._obs(obs)
+        return obs
 
-    def step(self, action: np.ndarray):
-        low, high = self._bounds
-        action = np.clip(np.asarray(action, dtype=np.float64), low, high)
+    def _advance(self, action: np.ndarray):
         obs, reward, _terminated, _truncated, info = self._env.step(action)
-        return self._obs(obs), float(reward), StepInfo(success=bool(info.get("success", 0.0)))
-
-    def physics_state(self) -> np.ndarray:
-        return physics_state(self._env.model, self._env.data)
-
-    def set_physics_state(self, state: np.ndarray) -> None:
-        set_physics_state(self._env.model, self._env.data, state)
-
-    def render(self, size: int) -> np.ndarray:
-        if self._frames is None:
-            # Small frames render decimated robot meshes (vertex work dominates CPU rendering at 64 px).
-            self._frames = CameraFrames(self._env.model, self._env.data, self.spec.camera, self.spec.orientation,
-                                        lod_xml=self._env.fullpath)
-        return self._frames.render(size)
-
-    def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
+        return obs, reward, info.get("success", 0.0)
 
 
 class ScriptedExpert(Expert):

@@ -86,6 +86,19 @@ def test_reset_step_determinism(task_env):
     assert np.max(np.abs(other - a[0][0])) > 1e-6, f"{spec.name}: seeds 3 and 4 give the same start"
 
 
+def test_actions_are_clipped_to_the_bounds(task_env):
+    spec, env = task_env
+    low, high = env.action_bounds
+    wild = np.where(np.arange(env.action_dim) % 2 == 0, high + 3.0, low - 3.0).astype(np.float32)
+    after = []
+    for action in (wild, np.clip(wild, low, high)):
+        env.reset(6)
+        obs, reward, _ = env.step(action)
+        after.append((obs.state, env.physics_state(), reward))
+    for u, v in zip(*after):
+        np.testing.assert_array_equal(u, v)
+
+
 def test_set_physics_state_round_trip(task_env):
     spec, env = task_env
     env.reset(5)
@@ -118,12 +131,15 @@ def test_render_upright_and_not_blank(task_env):
 
 
 def test_replay_first_demo(task_env):
-    from suites.demos import DemoSet, demo_path
+    from bench.provenance import REPO_ROOT
+    from suites.demos import DemoSet
 
     spec, env = task_env
-    path = demo_path(spec.name)
-    if not path.exists():
-        pytest.skip(f"no stored demos for {spec.name} yet (bench demos --task {spec.name})")
+    # The committed set, whatever ORCA_DEMOS_DIR says: every registered task has one, so a missing file
+    # is a regression, not a reason to skip.
+    path = REPO_ROOT / "data" / "demos" / f"{spec.name}.npz"
+    assert path.exists(), (f"{path} is missing: every registered task's demos are committed "
+                           f"(git restore it, or regenerate with `bench demos --task {spec.name}`)")
     demos = DemoSet.load(path, verify=False)
     assert demos.meta.get("checksum") == demos.checksum(), "stored demos do not match their checksum"
     ep = demos.episodes[0]
