@@ -15,7 +15,6 @@ from __future__ import annotations
 import io
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -23,9 +22,7 @@ import pandas as pd
 from bench import stats
 from bench.grids import Grid
 from bench.io import write_bytes
-
-if TYPE_CHECKING:
-    from bench.tables import Table
+from bench.table_model import Table, output_dir, records_frame
 
 #: Up to this many points per run a curve is markers and lines; above it, lines with CI bands.
 FEW_POINTS = 5
@@ -203,8 +200,6 @@ def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profi
                           frame: pd.DataFrame | None = None, out_dir: str | Path | None = None) -> Path | None:
     """Write ``<grid>.png`` (metric) and ``<grid>_loss.png`` atomically into ``out_dir`` (default
     ``results/tables/<profile>/``); returns the metric figure's path, None (nothing written) without records."""
-    from bench.tables import output_dir, records_frame
-
     frame = records_frame(results_dir, profile, grid) if frame is None else frame
     png = learning_curves_png(grid, frame, profile)
     if png is None:
@@ -218,7 +213,7 @@ def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profi
 
 
 # --- bar charts of a table's cells --------------------------------------------------------------------------
-def bars_figure(table: "Table"):
+def bars_figure(table: Table):
     """One panel per task: a bar per method (mean over seeds) with its 95% CI; None without any cell."""
     cells = table.cells[~table.cells["column"].str.startswith("mean:")]
     if table.grid.kind != "score" or cells["mean"].notna().sum() == 0:
@@ -250,7 +245,7 @@ def bars_figure(table: "Table"):
     return fig
 
 
-def write_bars(table: "Table", path: str | Path) -> Path | None:
+def write_bars(table: Table, path: str | Path) -> Path | None:
     fig = bars_figure(table)
     if fig is None:
         return None

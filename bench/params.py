@@ -1,12 +1,13 @@
 """Parameter counts as the paper counts them (Table F and Table 3), from the model objects of a run.
 
-What the paper's totals count follows from its own numbers (it states only the totals):
-* **the modules that run** to turn a frame into the feature map: SCR 382.9M = SD 1.5's VAE encoder with
+What the paper's totals count follows from its own numbers (it states only the totals; they are in
+``results/paper/params.csv``, and ``tests/test_params.py`` checks each step below against them):
+* **the modules that run** to turn a frame into the feature map: SCR's total is SD 1.5's VAE encoder with
   ``quant_conv`` + the U-Net without its up blocks and output head (the forward stops after ``mid``); the
-  VAE decoder and the up blocks never run.  VC-1 303.3M = the ViT-L/16 without a head.
-* ORCA 480.1M = SCR + its frozen visual encoder (DINOv2-base, 86.58M) + its learnable condition (10.6M);
-* **the CLIP text encoder is not counted** (123.1M, run by every SD method): 480.1 - 382.9 - 10.6 = 86.6
-  is DINOv2-base alone;
+  VAE decoder and the up blocks never run.  VC-1's total is the ViT-L/16 without a head.
+* ORCA's total is SCR's + its frozen visual encoder (DINOv2-base) + its learnable condition;
+* **the CLIP text encoder is not counted** (run by every SD method): ORCA's total minus SCR's minus ORCA's
+  learnable count is DINOv2-base alone, with no room left for the text tower;
 * learnable parameters are the representation's (encoder + condition): SCR and VC-1 are listed with 0
   although they train the same compression layer and policy as ORCA.
 
@@ -16,19 +17,19 @@ visual encoder; the parameters owned by the modules that started, or by a module
 started (minus the text encoder's), are the total, and trainable representation parameters are the learnable count.  A full-size model can be counted
 on the ``meta`` device (no memory, no arithmetic), which ``bench params`` and the tests do.
 
-The paper's numbers are read from ``results/paper/params.csv`` only.
+The paper's numbers are read from ``results/paper/params.csv`` only (``bench.paper``).
 """
 from __future__ import annotations
 
 import contextlib
-import csv
-import functools
 import os
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
 from torch import nn
+
+from bench.paper import paper_value
 
 M = 1e6
 
@@ -50,30 +51,6 @@ class ParamRow:
     def matches(self) -> bool | None:
         """Equal to the paper's number at its precision (0.1M)."""
         return None if self.paper_m is None else round(self.ours_m, 1) == round(self.paper_m, 1)
-
-
-# --- the paper's numbers -----------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=1)
-def _paper_rows() -> tuple[dict, ...]:
-    from bench.tables import paper_dir
-
-    with open(paper_dir() / "params.csv", newline="") as f:
-        return tuple(csv.DictReader(f))
-
-
-def paper_value(table: str, method: str, quantity: str) -> float | None:
-    """The paper's number (M for parameters, ms for latency) from results/paper/params.csv, else None.
-    ``table``: "efficiency" (Table F) or "table3"; ``quantity``: total_params, learnable_params, latency."""
-    for r in _paper_rows():
-        if (r["table"], r["method"], r["quantity"]) == (table, method, quantity):
-            return float(r["value"])
-    return None
-
-
-def paper_latency_ms() -> dict[str, float]:
-    """Table F's latency per method (ms per frame; the paper does not name its GPU)."""
-    return {r["method"]: float(r["value"]) for r in _paper_rows()
-            if r["table"] == "efficiency" and r["quantity"] == "latency"}
 
 
 # --- counting the modules that run -------------------------------------------------------------------------

@@ -12,7 +12,8 @@ Rows:
 * ``sd15 full U-Net``: the same with the whole unmodified U-Net forward (up blocks + output head);
 * ``orca``: the ORCA condition (DINOv2-base features, projection, CLIP text encoder) + the SCR path;
 * components: VAE encoder alone, truncated U-Net alone, full U-Net alone, text encoder alone.
-Ratios: SCR / VC-1 (paper 26 / 11 = 2.36), ORCA / SCR (48 / 26 = 1.85), full / truncated U-Net.
+Ratios: SCR / VC-1, ORCA / SCR, ORCA / VC-1, full / truncated U-Net; ``render`` sets them beside the ratios
+of the paper's Table F latencies (read from ``results/paper/params.csv`` through ``bench.paper``).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from typing import Callable
 
 import torch
 
-from bench.params import paper_latency_ms
+from bench.paper import paper_latency_ms
 
 DEFAULT_ENCODERS = ("vc1", "clip", "dinov2-base", "siglip", "theia", "sd-vae", "cnn")
 

@@ -12,7 +12,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
-from bench import figures, tables  # noqa: E402
+from bench import figures, table_model  # noqa: E402
 from bench.grids import GRIDS  # noqa: E402
 from bench.records import record_path, write_record  # noqa: E402
 
@@ -120,7 +120,7 @@ def test_bar_chart_one_bar_and_ci_per_cell(tmp_path):
     for r in frame(2)["record"]:
         if not (r["method"] == "orca" and r["task"] == "relocate"):
             write_record(record_path(tmp_path, "tiny", "adroit", r["task"], r["method"], r["seed"]), r)
-    t = tables.build_table(GRID, tmp_path, "tiny", n_boot=100)
+    t = table_model.build_table(GRID, tmp_path, "tiny", n_boot=100)
     fig = figures.bars_figure(t)
     pen, rel = _axes(fig)[:2]
     heights = [p.get_height() for p in pen.patches]

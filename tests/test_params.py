@@ -2,17 +2,20 @@
 
 Full-size models with random weights are built on the meta device (no memory, no arithmetic) by the same
 builders a run uses; one probe frame through ``frame_features`` finds the modules that run.  The paper's
-numbers are read from results/paper/params.csv.
+numbers are read from results/paper/params.csv (bench.paper).
 """
+from pathlib import Path
+
 import pytest
 import torch
 
 from bench import params
+from bench.paper import paper_value
 from bench.registry import METHODS
 
 
 def paper(table, method, quantity):
-    value = params.paper_value(table, method, quantity)
+    value = paper_value(table, method, quantity)
     assert value is not None, (table, method, quantity)
     return value
 
@@ -31,8 +34,12 @@ def test_what_the_count_leaves_out_of_sd():
     # Never run: VAE decoder (49.49M) + U-Net up blocks + output head; the text encoder runs but is not counted.
     assert scr["not_run"] > sd["unet_up"] > 500e6
     assert round(scr["text_encoder"] / 1e6, 2) == 123.06 and orca["text_encoder"] == scr["text_encoder"]
-    # ORCA = SCR + DINOv2-base + its learnable condition.
-    assert round((orca["total"] - scr["total"] - orca["learnable"]) / 1e6, 2) == 86.58
+    # ORCA = SCR + DINOv2-base + its learnable condition, and so are the paper's totals: no room for the text tower.
+    dinov2 = (orca["total"] - scr["total"] - orca["learnable"]) / 1e6
+    assert round(dinov2, 2) == 86.58
+    paper_rest = (paper("efficiency", "orca", "total_params") - paper("efficiency", "scr", "total_params")
+                  - paper("efficiency", "orca", "learnable_params"))
+    assert round(paper_rest, 1) == round(dinov2, 1)
     assert round((sd["unet_down"] + sd["unet_mid"]) / 1e6, 1) == paper("table3", "scr-finetune", "learnable_params")
 
 
@@ -63,10 +70,26 @@ def test_a_module_that_does_not_run_is_not_counted():
                       "text_encoder": 0}
 
 
-def test_paper_numbers_come_from_results_paper():
-    assert params.paper_latency_ms() == {"vc1": 11.0, "scr": 26.0, "orca": 48.0}
-    assert params.paper_value("efficiency", "orca", "total_params") == 480.1
-    assert params.paper_value("efficiency", "nope", "total_params") is None
+def test_paper_numbers_come_from_results_paper(tmp_path):
+    import csv
+
+    from bench import paper as paper_numbers
+    from bench.errors import UserError
+
+    with open(paper_numbers.paper_dir() / "params.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert paper_numbers.paper_dir() == Path(__file__).resolve().parent.parent / "results" / "paper"
+    assert paper_numbers.paper_latency_ms() == {r["method"]: float(r["value"]) for r in rows
+                                                if r["table"] == "efficiency" and r["quantity"] == "latency"}
+    assert set(paper_numbers.paper_latency_ms()) == {"vc1", "scr", "orca"}
+    assert paper_numbers.paper_value("efficiency", "nope", "total_params") is None
+    # Another folder's numbers are that folder's: nothing is remembered from results/paper.
+    (tmp_path / "params.csv").write_text("table,method,quantity,value,unit\nefficiency,orca,total_params,1.5,M\n"
+                                         "efficiency,orca,latency,7.0,ms\n")
+    assert paper_numbers.paper_value("efficiency", "orca", "total_params", tmp_path) == 1.5
+    assert paper_numbers.paper_latency_ms(tmp_path) == {"orca": 7.0}
+    with pytest.raises(UserError, match="params.csv is missing"):
+        paper_numbers.paper_value("efficiency", "orca", "total_params", tmp_path / "nowhere")
 
 
 @pytest.mark.slow
@@ -96,13 +119,13 @@ def test_the_count_does_not_depend_on_traces_or_earlier_calls():
 
 
 def test_efficiency_table_reads_the_records_counts():
-    from bench import tables
+    from bench import table_model
 
     record = {"train": {"learnable_params": {"policy": 9, "compression": 9, "condition": 10_621_440, "encoder": 0},
                         "frozen_params": 1_066_000_000,  # the whole pipeline: not Table F's count
                         "counted_params": {"total": 480_082_560, "learnable": 10_621_440}},
               "timings": {"ms_per_frame": 9.0, "ms_per_frame_batch1": 48.2}}
-    assert tables.total_params(record) == 480_082_560 and tables.learnable_params(record) == 10_621_440
-    assert tables.latency_ms(record) == 48.2
+    assert table_model.total_params(record) == 480_082_560 and table_model.learnable_params(record) == 10_621_440
+    assert table_model.latency_ms(record) == 48.2
     del record["train"]["counted_params"], record["timings"]["ms_per_frame_batch1"]
-    assert tables.total_params(record) == 1_066_000_000 + 10_621_440 and tables.latency_ms(record) == 9.0
+    assert table_model.total_params(record) == 1_066_000_000 + 10_621_440 and table_model.latency_ms(record) == 9.0

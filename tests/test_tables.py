@@ -13,14 +13,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import stats, tables
+from bench import stats, table_compare, table_model, table_render
 from bench.cli import main
 from bench.grids import GRIDS, Grid, Group, Row
 from bench.records import record_path, write_record
 from bench.registry import METHODS
 
-PAPER = Path(__file__).resolve().parent.parent / "results" / "paper"
-PAPER_TEX = Path("/work/shared/paper/000_67a7f1b613789d97.txt")
+REPO = Path(__file__).resolve().parent.parent
+PAPER = REPO / "results" / "paper"
+#: The paper's LaTeX source, beside the repository on the project's machines (absent on CI).
+PAPER_SOURCE_DIR = REPO.parent / "shared" / "paper"
 SUITE = {"pen": "adroit", "relocate": "adroit", "walker-stand": "dmc", "assembly": "metaworld"}
 
 
@@ -80,7 +82,7 @@ def results(tmp_path):
 
 
 def test_cell_values_bold_missing_and_suite_means(results):
-    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
+    t = table_model.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
     scr, orca = t.cell("scr", "pen"), t.cell("orca", "pen")
     assert (round(scr["mean"], 6), round(scr["std"], 6), scr["n"]) == (84.0, 4.0, 3)
     assert round(orca["mean"], 1) == 86.7 and round(orca["std"], 1) == 2.3
@@ -92,7 +94,7 @@ def test_cell_values_bold_missing_and_suite_means(results):
     assert math.isnan(t.cell("orca", "mean:adroit")["mean"])  # a mean needs every task of the suite
     coop = t.cell("coop", "pen")
     assert coop["n"] == 1 and math.isnan(coop["std"])
-    md = tables.to_markdown(t)
+    md = table_render.to_markdown(t)
     row = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
     assert "84.0 ± 4.0" in row["SCR"] and "**86.7** ± 2.3" in row["ORCA (Ours)"]
     assert "57.0" in row["SCR"]  # suite mean
@@ -110,12 +112,12 @@ def test_bold_needs_a_unique_best_at_the_shown_precision(tmp_path):
     put(tmp_path, "relocate", "scr", 0, [40] * 5)
     put(tmp_path, "relocate", "orca", 0, [40.04] * 5)  # 40.0 as printed: a tie
     put(tmp_path, "relocate", "coop", 0, [10] * 5)
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
     assert not t.cells["bold"].any()  # two ties: nothing is bold
     put(tmp_path, "relocate", "tadp", 0, [40.06] * 5)  # 40.1 as printed: unique
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
     assert t.cells.loc[t.cells["bold"], ["method", "column"]].values.tolist() == [["tadp", "relocate"]]
-    assert "only when it is unique at the shown precision (ties: no bold)" in tables.caption(t)
+    assert "only when it is unique at the shown precision (ties: no bold)" in table_render.caption(t)
 
 
 CLIP_RAN = {"method_spec": {"encoder": "clip", "backbone": "ViT-L/14"},
@@ -126,15 +128,15 @@ def test_backbone_column_footnotes_what_ran(tmp_path):
     put(tmp_path, "pen", "clip", 0, [40] * 5, **CLIP_RAN)
     put(tmp_path, "pen", "vc1", 0, [40] * 5, method_spec={"encoder": "vc1", "backbone": "ViT-L/16"})
     put(tmp_path, "pen", "scr", 0, [40] * 5, method_spec={"encoder": "sd15", "backbone": "SD 1.5"})
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
-    md = tables.to_markdown(t)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
+    md = table_render.to_markdown(t)
     row = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in md.splitlines() if line.startswith("| ")}
     assert row["CLIP"] == "ViT-L/16\u00b9"  # the paper's label, marked
     assert row["VC-1"] == "ViT-L/16" and row["SCR"] == "SD 1.5"  # what ran is what the paper prints
     assert row["TADP"] == "SD 1.5"  # no records: the paper's label, nothing to check it against
     assert ("- \u00b9 CLIP: the paper prints ViT-L/16; the runs used ViT-L/14 (encoder clip, arch ViT-L-14). "
             "The paper's label is kept for comparability. (At model size tiny: a small config") in md
-    assert "ViT-L/16$^{1}$" in tables.to_latex(t)
+    assert "ViT-L/16$^{1}$" in table_render.to_latex(t)
 
 
 def _sized(size: str, weights: str = "") -> dict:
@@ -143,23 +145,24 @@ def _sized(size: str, weights: str = "") -> dict:
 
 def test_paper_comparability_comes_from_the_records_not_the_profile_name(tmp_path):
     put(tmp_path, "pen", "scr", 0, [40] * 5, profile="paper", **_sized("tiny"))
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "paper", n_boot=10)
-    assert not t.paper_comparable and "not the paper's numbers" in tables.caption(t)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "paper", n_boot=10)
+    assert not t.paper_comparable and "not the paper's numbers" in table_render.caption(t)
     put(tmp_path, "pen", "scr", 0, [40] * 5, profile="mine", **_sized("full"))
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
-    assert t.paper_comparable and "comparable in kind with the paper's" in tables.caption(t)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
+    assert t.paper_comparable and "comparable in kind with the paper's" in table_render.caption(t)
     put(tmp_path, "pen", "scr", 1, [40] * 5, profile="mine", **_sized("full", "random"))
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
-    assert not t.paper_comparable and "1 run(s) with random weights" in tables.caption(t)
-    assert "1 run(s) with random weights" in tables.compare_markdown(t)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
+    assert not t.paper_comparable and "1 run(s) with random weights" in table_render.caption(t)
+    assert "1 run(s) with random weights" in table_compare.compare_markdown(t)
     # Records without a config: the profile's model_size field decides.
     put(tmp_path, "pen", "scr", 0, [40] * 5)
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
-    assert t.model_sizes == ("tiny",) and "model size tiny: smaller models than the paper's" in tables.to_markdown(t)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
+    assert t.model_sizes == ("tiny",)
+    assert "model size tiny: smaller models than the paper's" in table_render.to_markdown(t)
 
 
 def test_paired_difference_against_scr(results):
-    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=500)
+    t = table_model.build_table(GRIDS.get("table2"), results, "tiny", n_boot=500)
     p = t.paired.set_index(["method", "column"])
     orca = p.loc[("orca", "pen")]
     assert orca["diff"] == pytest.approx(86.6667 - 84.0, abs=1e-3) and orca["pairs"] == 3
@@ -167,7 +170,7 @@ def test_paired_difference_against_scr(results):
     assert p.loc[("coop", "pen"), "pairs"] == 1  # only seed 0 pairs
     assert p.loc[("coop", "pen"), "diff"] == pytest.approx(60.0 - 80.0)
     assert p.loc[("orca", "relocate"), "pairs"] == 0  # failed only: nothing to pair
-    md = tables.paired_markdown(t)
+    md = table_render.paired_markdown(t)
     row = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
     assert "SCR" not in row and "\u2013" in row["CLIP"]
     assert "| CoOp | \u221220.0 [\u221220.0, \u221220.0]\u2193 |" in row["CoOp"]  # constant: the CI is a point
@@ -192,28 +195,28 @@ def test_paper_in_ci_only_for_narrow_cis(tmp_path):
     for seed in range(3):
         put(tmp_path, "pen", "scr", seed, [84] * 5)  # narrow: [84, 84]
         put(tmp_path, "relocate", "scr", seed, [0, 100, 0, 100, 0])  # wide
-    t = tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=300)
-    df = tables.compare_frame(t).set_index(["method", "column"])
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=300)
+    df = table_compare.compare_frame(t).set_index(["method", "column"])
     assert df.loc[("scr", "pen"), "paper_in_ci"] == True  # noqa: E712  (paper: 84.0)
     wide = df.loc[("scr", "relocate")]
-    assert wide["ci_too_wide"] and wide["paper_in_ci"] is None and wide["ci_width"] > tables.MAX_CI_WIDTH
-    md = tables.compare_markdown(t)
+    assert wide["ci_too_wide"] and wide["paper_in_ci"] is None and wide["ci_width"] > table_compare.MAX_CI_WIDTH
+    md = table_compare.compare_markdown(t)
     assert "| SCR | Adroit Relocate |" in md and md.split("| SCR | Adroit Relocate |")[1].splitlines()[0].endswith(
         "| CI too wide |")
-    assert f"at most {tables.MAX_CI_WIDTH:g} points wide" in md
-    assert "CI too wide" in tables.compare_latex(t)
+    assert f"at most {table_compare.MAX_CI_WIDTH:g} points wide" in md
+    assert "CI too wide" in table_compare.compare_latex(t)
 
 
 def test_runs_with_overrides_are_noted(tmp_path):
     put(tmp_path, "pen", "scr", 0, [80] * 5, overrides={"profile.epochs": 2})
     put(tmp_path, "pen", "scr", 1, [80] * 5)
-    md = tables.to_markdown(tables.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10))
+    md = table_render.to_markdown(table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10))
     assert "1 run(s) used settings beyond profile tiny: profile.epochs=2." in md
 
 
 def test_csv_is_long_and_complete(results):
-    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
-    df = pd.read_csv(__import__("io").StringIO(tables.to_csv(t)))
+    t = table_model.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
+    df = pd.read_csv(__import__("io").StringIO(table_render.to_csv(t)))
     grid = GRIDS.get("table2")
     assert len(df) == len(grid.methods) * 3  # pen, relocate, mean
     r = df[(df.method == "scr") & (df.column == "pen")].iloc[0]
@@ -251,8 +254,8 @@ def test_bootstrap_ci_contains_the_mean_and_is_deterministic():
 
 
 def test_latex_has_the_papers_structure(results):
-    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=100)
-    tex = tables.to_latex(t)
+    t = table_model.build_table(GRIDS.get("table2"), results, "tiny", n_boot=100)
+    tex = table_render.to_latex(t)
     assert "\\begin{tabular}{l|c|cc|c}" in tex
     assert "\\resizebox{\\linewidth}{!}{" in tex and "\\end{tabular}}" in tex
     assert tex.index("\\toprule") < tex.index("\\midrule\n    \\midrule") < tex.index("\\bottomrule")
@@ -263,7 +266,7 @@ def test_latex_has_the_papers_structure(results):
     assert len(rows) == len(GRIDS.get("table2").rows)
     assert all(r.count("&") == 4 for r in rows)  # label, backbone, pen, relocate, mean
     assert body.count("\\midrule") == 1  # before ORCA, as in the paper
-    assert tables.tex_escape("50% a_b & #1") == "50\\% a\\_b \\& \\#1"
+    assert table_render.tex_escape("50% a_b & #1") == "50\\% a\\_b \\& \\#1"
 
 
 def _compile(tex_body: str, tmp_path: Path) -> subprocess.CompletedProcess:
@@ -280,18 +283,18 @@ def test_latex_compiles_for_every_grid(results, tmp_path):
     put(results, "pen", "clip", 0, [40] * 5, **CLIP_RAN)  # a Backbone footnote mark in the LaTeX too
     body = []
     for grid in GRIDS:
-        t = tables.build_table(grid, results, "tiny", n_boot=50)
-        body += [tables.to_latex(t), tables.compare_latex(t) if (PAPER / f"{grid.name}.csv").exists()
-                 or grid.kind == "efficiency" else "", tables.paired_latex(t) if tables.has_paired(t) else "",
-                 "\\clearpage"]
+        t = table_model.build_table(grid, results, "tiny", n_boot=50)
+        compared = (PAPER / f"{grid.name}.csv").exists() or grid.kind == "efficiency"
+        body += [table_render.to_latex(t), table_compare.compare_latex(t) if compared else "",
+                 table_render.paired_latex(t) if table_model.has_paired(t) else "", "\\clearpage"]
     out = _compile("\n".join(body), tmp_path / "")
     assert out.returncode == 0, out.stdout[-3000:]
     assert (tmp_path / "t.pdf").stat().st_size > 1000
 
 
 def test_compare_with_paper(results):
-    t = tables.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
-    df = tables.compare_frame(t)
+    t = table_model.build_table(GRIDS.get("table2"), results, "tiny", n_boot=300)
+    df = table_compare.compare_frame(t)
     r = df[(df.method == "scr") & (df.column == "pen")].iloc[0]
     assert (r.paper_mean, r.paper_std) == (84.0, 4.0)  # the paper's Table 2, SCR, Pen
     assert r.measured_mean == pytest.approx(84.0) and r["diff"] == pytest.approx(0.0)
@@ -300,7 +303,7 @@ def test_compare_with_paper(results):
     assert r["diff"] == pytest.approx(86.6667 - 86.7, abs=1e-3)
     r = df[(df.method == "clip") & (df.column == "mean:adroit")].iloc[0]
     assert r.paper_mean == 51.4 and math.isnan(r.measured_mean) and math.isnan(r["diff"])
-    md = tables.compare_markdown(t)
+    md = table_compare.compare_markdown(t)
     assert "| SCR | Adroit Pen | 84.0 ± 4.0 | 84.0 ± 4.0 | +0.0 |" in md
 
 
@@ -309,13 +312,13 @@ def test_compare_parameter_counts(tmp_path):
              "frozen_params": 469_500_000}
     for task in ("pen", "relocate"):
         put(tmp_path, task, "orca", 0, [80] * 5, train=train, timings={"ms_per_frame": 47.6})
-    t3 = tables.build_table(GRIDS.get("table3"), tmp_path, "tiny", n_boot=50)
-    assert "| ORCA (Ours) | 10.6M |" in tables.to_markdown(t3)
-    df = tables.compare_frame(t3)
+    t3 = table_model.build_table(GRIDS.get("table3"), tmp_path, "tiny", n_boot=50)
+    assert "| ORCA (Ours) | 10.6M |" in table_render.to_markdown(t3)
+    df = table_compare.compare_frame(t3)
     r = df[(df.method == "orca") & (df.column == "learnable")].iloc[0]
     assert r.paper_mean == pytest.approx(10.6e6) and r.measured_mean == pytest.approx(10.6e6)
-    eff = tables.build_table(GRIDS.get("efficiency"), tmp_path, "tiny", n_boot=50)
-    md = tables.to_markdown(eff)
+    eff = table_model.build_table(GRIDS.get("efficiency"), tmp_path, "tiny", n_boot=50)
+    md = table_render.to_markdown(eff)
     assert "| Ours | 480.1M | 10.6M | 48ms |" in md and "| VC-1 | \u2013 | \u2013 | \u2013 |" in md
 
 
@@ -323,13 +326,13 @@ def test_unregistered_rows_are_named_never_filled(tmp_path):
     grid = Grid("ghost", "Table Z", "tab:z", "Ghosts.", rows=(Row("scr", "SCR"), Row("no-such-method", "Ghost")),
                 groups=(Group("adroit", "Adroit", ("pen", "no-such-task"), ("Pen", "Nowhere")),))
     put(tmp_path, "pen", "scr", 0, [80] * 5)
-    t = tables.build_table(grid, tmp_path, "tiny", n_boot=10)
-    md = tables.to_markdown(t)
+    t = table_model.build_table(grid, tmp_path, "tiny", n_boot=10)
+    md = table_render.to_markdown(t)
     assert "columns stay missing): no-such-task." in md and "rows stay missing): no-such-method." in md
     assert t.cell("scr", "pen")["mean"] == 80 and math.isnan(t.cell("scr", "no-such-task")["mean"])
     assert t.cells[t.cells["method"] == "no-such-method"]["mean"].isna().all()
     missing = [m for m in GRIDS.get("table3").methods if m not in METHODS]
-    md3 = tables.to_markdown(tables.build_table(GRIDS.get("table3"), tmp_path, "tiny", n_boot=10))
+    md3 = table_render.to_markdown(table_model.build_table(GRIDS.get("table3"), tmp_path, "tiny", n_boot=10))
     for m in missing:
         assert m in md3
 
@@ -347,7 +350,7 @@ def test_figure_png(results):
 
 def test_loss_curves_come_from_every_epoch(tmp_path):
     from bench.figures import loss_frame, write_learning_curves
-    from bench.tables import records_frame
+    from bench.table_model import records_frame
 
     grid = GRIDS.get("table2")
     for seed, scale in enumerate((1.0, 2.0)):
@@ -388,7 +391,7 @@ def test_every_score_grid_has_paper_numbers_matching_its_rows_and_columns():
         df = pd.read_csv(PAPER / f"{grid.name}.csv")
         assert set(df["table"]) == {grid.name}
         assert list(dict.fromkeys(df["method"])) == list(grid.methods), grid.name
-        cols = [c.key for c in tables.columns(grid)]
+        cols = [c.key for c in table_model.columns(grid)]
         got = [f"mean:{s}" if t == "mean" else t for s, t in zip(df["suite"], df["task"])]
         assert got == cols * len(grid.methods), grid.name
         assert df["mean"].notna().all()
@@ -426,11 +429,44 @@ def test_paper_numbers_spot_checks():
     assert params[(params.method == "orca") & (params.quantity == "total_params")]["value"].item() == 480.1
 
 
-@pytest.mark.skipif(not PAPER_TEX.exists(), reason="the paper's LaTeX source is not on this machine")
+@pytest.mark.skipif(not PAPER_SOURCE_DIR.is_dir(),
+                    reason=f"no paper folder at {PAPER_SOURCE_DIR} (../shared/paper beside the repository): "
+                           "results/paper cannot be cross-checked against the paper's source here")
 def test_transcription_matches_the_paper_source():
-    out = subprocess.run([sys.executable, str(PAPER / "transcribe.py"), str(PAPER_TEX), "--check"],
+    sources = [p for p in sorted(PAPER_SOURCE_DIR.iterdir())
+               if p.is_file() and "\\label{tab:combined_results}" in p.read_text(errors="replace")]
+    assert len(sources) == 1, f"expected one LaTeX source with Table 1 in {PAPER_SOURCE_DIR}, found {sources}"
+    out = subprocess.run([sys.executable, str(PAPER / "transcribe.py"), str(sources[0]), "--check"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+#: The table modules from the bottom up: each may import only the ones before it.
+LAYERS = ("paper", "table_model", "table_render", "table_compare", "figures", "tables")
+
+
+def _bench_imports(path: Path) -> set[str]:
+    """Every ``bench.<module>`` a file imports, at the top or inside a function."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name.split(".")[1] for a in node.names if a.name.startswith("bench.")}
+        elif isinstance(node, ast.ImportFrom) and node.module == "bench":
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("bench."):
+            found.add(node.module.split(".")[1])
+    return found
+
+
+def test_table_modules_import_only_downward():
+    for i, name in enumerate(LAYERS):
+        above = set(LAYERS[i:])
+        wrong = _bench_imports(REPO / "bench" / f"{name}.py") & above
+        assert not wrong, f"bench/{name}.py imports {sorted(wrong)}, which sit at or above it in {LAYERS}"
+    # The model is data: it renders nothing and reads no paper number.
+    assert not _bench_imports(REPO / "bench" / "table_model.py") & {"paper", "io", "figures"}
 
 
 def test_grids_are_consistent():
@@ -449,7 +485,7 @@ def test_grids_are_consistent():
 
 def test_metric_values_are_never_typed_into_tables():
     """Numbers in a rendered table come from records: an empty results folder renders only dashes."""
-    t = tables.build_table(GRIDS.get("table1"), Path("/nonexistent-results"), "tiny", n_boot=10)
-    md = tables.to_markdown(t)
+    t = table_model.build_table(GRIDS.get("table1"), Path("/nonexistent-results"), "tiny", n_boot=10)
+    md = table_render.to_markdown(t)
     body = [line for line in md.splitlines() if line.startswith("| ") and "Methods" not in line]
     assert body and all(not re.search(r"\d+\.\d", line.split("|", 3)[3]) for line in body)
