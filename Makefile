@@ -4,7 +4,8 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 BENCH := $(VENV)/bin/bench
-PROFILE ?= tiny
+# small: the committed CPU tables (models pretrained here); tiny: the 8-minute pipeline check; paper: the protocol.
+PROFILE ?= small
 JOBS ?= $(shell nproc)
 export MUJOCO_GL ?= egl
 export OMP_WAIT_POLICY ?= PASSIVE
@@ -14,7 +15,7 @@ STAMP := $(VENV)/.setup-$(shell cat pyproject.toml constraints.txt | sha1sum | c
 .PHONY: setup test test-fast $(TABLES) tables demos perf help libero
 
 help:
-	@echo "make table1   # tiny profile by default: PROFILE=paper for the real protocol"
+	@echo "make table1   # small profile (committed records, runs what is missing); PROFILE=tiny: 8-min check, PROFILE=paper: the protocol"
 	@echo "make test     # the test suite"
 
 setup: $(STAMP)

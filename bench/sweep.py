@@ -432,6 +432,10 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
             log(f"skip {s.key} (ok record exists)")
         for s in p.runs:
             log(f"would run {s.key}")
+        if p.runs:
+            from bench.estimate import estimate
+
+            log(estimate(p.runs).line(jobs or available_cores()))
         return Summary(names, launcher, profile, seeds, tuple(skipped), p.unavailable, time.time() - t0,
                        p.invalid, would_run=p.runs, dry_run=True, labels=labels)
     if p.runs:
@@ -442,6 +446,10 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
         + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {threads_per_job(jobs)} threads"
            if launcher == "local" else ""))
+    if p.runs:
+        from bench.estimate import estimate
+
+        log(estimate(p.runs).line(min(jobs, max(1, len(local_groups(p.runs)))) if launcher == "local" else jobs))
     if launcher == "local":
         done = run_local(p.runs, run_fn, jobs, log)
     elif launcher == "slurm":

@@ -129,6 +129,9 @@ class Table:
     #: lacks it), and how many ok records ran an encoder with random weights.
     model_sizes: tuple[str, ...] = ()
     random_weights: int = 0
+    #: How many ok records ran an encoder with the small weights pretrained here (a ``weights/`` path of
+    #: this repository: `bench pretrain`), not the published ones.
+    pretrained_here: int = 0
     #: Per task, the metric's name as its records state it (``metric.name``).
     metrics: dict[str, str] = field(default_factory=dict)
 
@@ -148,7 +151,7 @@ class Table:
     def paper_comparable(self) -> bool:
         """Whether these numbers may stand beside the paper's: every run used the published architectures
         with real weights (model size "full")."""
-        return self.model_sizes == ("full",) and self.random_weights == 0
+        return self.model_sizes == ("full",) and self.random_weights == 0 and self.pretrained_here == 0
 
 
 def _registered(names: Iterable[str], registry) -> set[str]:
@@ -209,6 +212,7 @@ def build_table(grid: Grid, results_dir: str | Path = "results", profile: str = 
         backbones={m: tuple(sorted({b for b in map(_ran_backbone, ok.loc[ok["method"] == m, "record"]) if b}))
                    for m in grid.methods},
         model_sizes=tuple(sizes), random_weights=int(sum(_random_weights(rec) for rec in ok["record"])),
+        pretrained_here=int(sum(_pretrained_here(rec) for rec in ok["record"])),
         metrics={rec["task"]: (rec.get("metric") or {}).get("name", "") for rec in ok["record"]},
     )
 
@@ -242,6 +246,17 @@ def _model_size(record: dict[str, Any], profile: str) -> str:
 def _random_weights(record: dict[str, Any]) -> bool:
     weights = ((record.get("config") or {}).get("encoder") or {}).get("weights") or ""
     return str(weights).strip().lower() == "random"
+
+
+def _pretrained_here(record: dict[str, Any]) -> bool:
+    """Whether the run's encoder, or an encoder its profile set up for it (ORCA's DINOv2), loaded the small
+    weights made by `bench pretrain` (paths under this repository's ``weights/``)."""
+    config = record.get("config") or {}
+    encoder = config.get("encoder") or {}
+    used = {encoder.get("name")} | {v for v in (config.get("condition") or {}).values() if isinstance(v, str)}
+    by_name = (config.get("profile") or {}).get("encoder_settings") or {}
+    settings = [encoder] + [v for k, v in by_name.items() if k in used and isinstance(v, dict)]
+    return any(str((s or {}).get("weights") or "").replace("\\", "/").startswith("weights/") for s in settings)
 
 
 def _ran_backbone(record: dict[str, Any]) -> tuple[str, str] | None:

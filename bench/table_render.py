@@ -95,6 +95,12 @@ def provenance_sentence(table: Table) -> str:
         what.append(f"model size {'/'.join(table.model_sizes)}: smaller models than the paper's")
     if table.random_weights:
         what.append(f"{table.random_weights} run(s) with random weights")
+    if table.pretrained_here and not what:
+        return (f"Profile {table.profile}: small models pretrained here on the tasks' frames (weights/, `bench "
+                "pretrain`), not the published weights. These are not the paper's numbers: they compare the "
+                "conditions at small scale.")
+    if table.pretrained_here:
+        what.append(f"{table.pretrained_here} run(s) with small models pretrained here")
     return (f"Profile {table.profile} ({'; '.join(what)}): these are not the paper's numbers and test nothing "
             "about its claims.")
 

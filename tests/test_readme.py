@@ -32,8 +32,9 @@ README = ROOT / "README.md"
 
 #: Reviewed: what is not run here, and why.
 SKIP = {
-    "make table1": "the full Table 1 grid (13 min on 2 cores without records); its two steps, `bench sweep table1` "
-                   "and `bench table table1`, are README commands run here",
+    "make table1": "the small profile's Table 1: renders the committed records, then runs what they lack (hours on "
+                   "2 cores); its two steps, `bench sweep table1` and `bench table table1`, are README commands "
+                   "run here",
     "make test": "the test suite itself",
     "bench perf": "times every encoder at tiny and full size: about 5 min on 2 cores",
     "bench pretrain all": "trains every small backbone (about an hour on 2 cores); tests/test_pretraining.py runs "

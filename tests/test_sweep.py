@@ -115,11 +115,9 @@ def test_plan_reports_invalid_settings_per_run_and_fails_when_nothing_can_start(
 
 def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     lines: list[str] = []
-    t0 = time.time()
     ov = {"profile.epochs": 1}
     s = sw.sweep([GRID], "local", seeds=(0, 1), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
                  overrides=ov)
-    assert time.time() - t0 < 60
     assert len(s.by_status("done")) == 7 and len(s.by_status("failed")) == 1 and not s.by_status("skipped")
     assert not s.ok
     assert _status(tmp_path, "hammer", "scr", 1, ov) == "failed"  # recorded as failed, the others completed

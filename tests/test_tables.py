@@ -154,6 +154,21 @@ def test_paper_comparability_comes_from_the_records_not_the_profile_name(tmp_pat
     t = table_model.build_table(GRIDS.get("table2"), tmp_path, "mine", n_boot=10)
     assert not t.paper_comparable and "1 run(s) with random weights" in table_render.caption(t)
     assert "1 run(s) with random weights" in table_compare.compare_markdown(t)
+    # The small profile: full-size loaders, weights pretrained here (a repo-relative weights/ path), never
+    # presented as comparable; ORCA's DINOv2 slot set by the profile counts too.
+    put(tmp_path, "pen", "scr", 0, [40] * 5, profile="ours", **_sized("full", "weights/sd15-small"))
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "ours", n_boot=10)
+    assert not t.paper_comparable and t.pretrained_here == 1
+    assert "small models pretrained here" in table_render.caption(t) and "not the paper's numbers" in table_render.caption(t)
+    orca = _sized("full")
+    orca["config"]["condition"] = {"visual_encoder": "dinov2-base"}
+    orca["config"]["profile"]["encoder_settings"] = {"dinov2-base": {"weights": "weights/dinov2-small"},
+                                                     "clip": {"weights": "weights/clip-small"}}
+    put(tmp_path, "pen", "scr", 0, [40] * 5, profile="ours2", **orca)
+    assert table_model.build_table(GRIDS.get("table2"), tmp_path, "ours2", n_boot=10).pretrained_here == 1
+    orca["config"]["condition"] = {}
+    put(tmp_path, "pen", "scr", 0, [40] * 5, profile="ours3", **orca)  # settings of encoders it never built
+    assert table_model.build_table(GRIDS.get("table2"), tmp_path, "ours3", n_boot=10).paper_comparable
     # Records without a config: the profile's model_size field decides.
     put(tmp_path, "pen", "scr", 0, [40] * 5)
     t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)

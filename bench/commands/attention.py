@@ -4,6 +4,9 @@ from __future__ import annotations
 from bench.errors import UserError
 
 
+from bench.commands.run import PROFILE_HELP
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "attention", help="plot the U-Net's cross-attention maps per token over a demo episode",
@@ -16,7 +19,7 @@ def add_parser(sub):
     p.add_argument("--run", help="a run's checkpoint (results/checkpoints/...pt) or its record JSON; "
                                  "without it the condition is freshly built (untrained if learnable)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--profile", default="tiny", help="tiny (default) or paper; ignored with --run")
+    p.add_argument("--profile", default="tiny", help=PROFILE_HELP + "; ignored with --run")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a setting")
     p.add_argument("--episode", type=int, default=0, help="which demo episode (default 0)")
     p.add_argument("--columns", type=int, default=6, help="frames shown, evenly spaced over the episode")

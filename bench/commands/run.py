@@ -5,6 +5,10 @@ import sys
 
 from bench.errors import UserError
 
+#: ``--profile``'s help, shared by every command that takes one.
+PROFILE_HELP = ("tiny (default: random small models, the 8-minute pipeline check), small (models pretrained "
+                "here, the CPU tables) or paper (the paper's protocol); `bench list profiles`")
+
 
 def add_parser(sub):
     p = sub.add_parser("run", help="run tasks x seeds for one method; one record per run",
@@ -16,7 +20,7 @@ def add_parser(sub):
     p.add_argument("--cond", "--condition", dest="cond", help="a condition; with --encoder (default sd15) picks the method")
     p.add_argument("--encoder", help="an encoder (default sd15 when --cond is given)")
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default: the profile's seeds)")
-    p.add_argument("--profile", default="tiny", help="tiny (default) or paper")
+    p.add_argument("--profile", default="tiny", help=PROFILE_HELP)
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a setting, e.g. --set profile.epochs=10 --set encoder.timestep=100")
     p.add_argument("--config", help="a JSON/YAML file of {section: {key: value}} overrides")

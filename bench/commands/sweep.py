@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 
+from bench.commands.run import PROFILE_HELP
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "sweep", help="run a table's grid (tasks x methods x seeds); skips runs whose record exists",
@@ -9,7 +12,7 @@ def add_parser(sub):
                     "--slurm-partition gpu --slurm-gpus 1; bench sweep table4 --launcher ray --ray-address auto")
     p.add_argument("tables", nargs="+", metavar="TABLE", help="grid name(s) (table1 ... table5, appendix grids) or all")
     p.add_argument("--launcher", default="local", help="local (process pool, default), slurm (submitit) or ray")
-    p.add_argument("--profile", default="tiny", help="tiny (default) or paper")
+    p.add_argument("--profile", default="tiny", help=PROFILE_HELP)
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default: the profile's seeds)")
     p.add_argument("--jobs", type=int, default=None,
                    help="runs at once (local and local Ray; default: the CPU cores; each gets cores/jobs threads)")

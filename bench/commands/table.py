@@ -5,13 +5,16 @@ from __future__ import annotations
 from bench.errors import UserError
 
 
+from bench.commands.run import PROFILE_HELP
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "table", help="render a table from records into results/tables/<profile>/",
         description="Examples: bench table table1; bench table table2 --format all --compare paper; "
                     "bench table all --profile paper; bench table --list")
     p.add_argument("tables", nargs="*", metavar="NAME", help="grid name(s) (table1 ... table5, appendix grids) or all")
-    p.add_argument("--profile", default="tiny", help="tiny (default) or paper")
+    p.add_argument("--profile", default="tiny", help=PROFILE_HELP)
     p.add_argument("--format", default="markdown",
                    help="markdown (default), latex, csv, or all (all three plus the learning-curve and bar PNGs)")
     p.add_argument("--compare", default=None, metavar="paper",
