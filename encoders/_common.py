@@ -141,6 +141,14 @@ def count(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def config_digest(model) -> str:
+    """8 hex digits of a diffusers model's config: part of a loaded SD model's weights id (folder:digest)."""
+    import hashlib
+    import json
+
+    return hashlib.sha1(json.dumps(dict(model.config), sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
 def locate_folder(config, default_id: str, files: list[str], weights: list[tuple[str, ...]]) -> Path:
     """A Hugging Face layout folder (local, or ``default_id`` in the offline cache) holding ``files`` and one
     file of each alternative group in ``weights`` (.safetensors or .bin); else a UserError naming them all."""

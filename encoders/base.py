@@ -7,6 +7,9 @@ An encoder turns frames into dense feature maps ``(B, C, h, w)`` (or, for the st
     features(prepared, context) -> feature maps; ``context`` is the condition's (B, 77, D) for SD
 
 With a static condition (or no context at all) the runner caches ``features`` too.
+
+Building is one template, ``EncoderConfig.build`` (validate, seed, pick the weights, wrap, freeze); an
+encoder fills in its hooks only (``build_tiny``, ``build_random_full``, ``load_full``, ``wrap``).
 """
 from __future__ import annotations
 
@@ -22,6 +25,8 @@ from torch import nn
 
 from bench.errors import UserError
 
+MODEL_SIZES = ("tiny", "full")
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -35,11 +40,57 @@ class EncoderConfig:
     takes_context: ClassVar[bool] = False
     #: False for encoders that read the low-dimensional simulator state instead of frames.
     uses_pixels: ClassVar[bool] = True
+    #: False for encoders trained with the policy (the tabula-rasa CNN): ``build`` leaves them trainable.
+    frozen: ClassVar[bool] = True
 
-    @abc.abstractmethod
     def build(self, model_size: str, seed: int = 0) -> "Encoder":
         """``model_size`` "tiny": the same classes from small configs with weights seeded by ``seed``;
-        "full": the published architecture with real weights (``UserError`` naming the files if missing)."""
+        "full": the published architecture with real weights (``UserError`` naming the files if missing),
+        or with weights seeded by ``seed`` where ``weights=random`` (``encoders._common.wants_random``).
+
+        The template every encoder shares, in order: check ``model_size`` and the config (``validate``),
+        pick the weights (``pick_weights``: the seeded ``build_tiny`` / ``build_random_full``, or
+        ``load_full``), ``wrap`` them in the Encoder, freeze it (eval, no gradients) unless trainable."""
+        if model_size not in MODEL_SIZES:
+            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
+        self.validate()
+        parts, weights_id = self.pick_weights(model_size, seed)
+        encoder = self.wrap(parts, weights_id)
+        return freeze(encoder) if self.frozen else encoder
+
+    def validate(self) -> None:
+        """UserError for a setting ``build`` cannot use (checks that ``__post_init__`` leaves to build time)."""
+
+    def pick_weights(self, model_size: str, seed: int) -> tuple[Any, str]:
+        """-> (parts for ``wrap``, weights id).  Random weights are drawn under ``seeded(seed)`` and named
+        "tiny-seed<n>" / "random-full-seed<n>"; loaded ones are named by ``load_full`` (their source).
+        Loading is not seeded: it reads the caller's RNG as it always has."""
+        from encoders._common import wants_random
+
+        if model_size == "tiny" or wants_random(self):
+            tiny = model_size == "tiny"
+            with seeded(seed):
+                parts = self.build_tiny(seed) if tiny else self.build_random_full(seed)
+            return parts, f"{'tiny' if tiny else 'random-full'}-seed{seed}"
+        return self.load_full()
+
+    # -- hooks of the template (``seed`` is already set; a hook needs it only to reseed a part of its own) --
+    def build_tiny(self, seed: int) -> Any:
+        """The same classes from small configs; random weights from torch's (seeded) RNG."""
+        raise NotImplementedError(f"{type(self).__name__} defines no build_tiny")
+
+    def build_random_full(self, seed: int) -> Any:
+        """The published architecture with random weights from torch's (seeded) RNG; nothing read."""
+        raise NotImplementedError(f"{type(self).__name__} defines no build_random_full")
+
+    def load_full(self) -> tuple[Any, str]:
+        """-> (parts, weights id): the published architecture with weights read from disk, located and
+        card-checked (``encoders._common.locate_*``); UserError naming the files and the fix if missing."""
+        raise NotImplementedError(f"{type(self).__name__} defines no load_full")
+
+    def wrap(self, parts: Any, weights_id: str) -> "Encoder":
+        """The Encoder around what a hook built."""
+        raise NotImplementedError(f"{type(self).__name__} defines no wrap")
 
     def weights_env_var(self) -> str:
         return "ORCA_WEIGHTS_" + self.name.upper().replace("-", "_").replace(".", "_")
@@ -58,7 +109,8 @@ class EncoderConfig:
 
 
 class Encoder(nn.Module):
-    """A frozen visual encoder (all of its parameters are frozen unless a method fine-tunes it)."""
+    """A frozen visual encoder (all of its parameters are frozen unless a method fine-tunes it); frozen
+    by ``EncoderConfig.build`` (one constructed directly, as for a meta-device count, is not)."""
 
     #: True when ``prepare`` is a costly frozen model (SD's VAE): its output is cached on disk once per
     #: frame and shared by every method on this encoder, static conditions included.

@@ -25,8 +25,8 @@ import torch
 from bench.errors import UserError
 from bench.registry import ENCODERS
 from encoders._common import (TINY_INPUT, CLIP_MEAN, CLIP_STD, load_state_dict_file, load_strict, pixels, locate_file, report_from,
-                              tokens_to_map, unwrap, wants_random)
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+                              tokens_to_map, unwrap)
+from encoders.base import Encoder, EncoderConfig
 
 DEFAULT_HUB_ID = "laion/CLIP-ViT-L-14-laion2B-s32B-b82K"
 CHECKPOINT_NAMES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
@@ -75,7 +75,6 @@ class ClipImageEncoder(Encoder):
         super().__init__(config)
         self.visual = tower
         self._weights_id = weights_id
-        freeze(self)
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         size = self.visual.image_size
@@ -100,17 +99,20 @@ class ClipConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"hub id {DEFAULT_HUB_ID} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> ClipImageEncoder:
-        if model_size not in ("tiny", "full"):
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        if model_size == "tiny" or wants_random(self):
-            with seeded(seed):
-                tower = build_tower(self.arch, model_size)
-            return ClipImageEncoder(self, tower, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
+    def build_tiny(self, seed: int):
+        return build_tower(self.arch, "tiny")
+
+    def build_random_full(self, seed: int):
+        return build_tower(self.arch, "full")
+
+    def load_full(self):
         path = self.locate()
         tower = build_tower(self.arch, "full", folder_model_config(path))
         load_strict(tower, visual_state_dict(path), str(path), self.name)
-        return ClipImageEncoder(self, tower, str(path))
+        return tower, str(path)
+
+    def wrap(self, tower, weights_id: str) -> ClipImageEncoder:
+        return ClipImageEncoder(self, tower, weights_id)
 
 
 ENCODERS.register(ClipConfig(name="clip"))

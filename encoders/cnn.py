@@ -21,19 +21,21 @@ from bench.registry import ENCODERS
 from encoders.base import Encoder, EncoderConfig, seeded
 
 
-class CNNEncoder(Encoder):
-    _weights_id = "scratch"
+def build_net(channels: tuple) -> nn.Sequential:
+    """Stride-2 3x3 convolutions with ReLU, random weights from torch's (seeded) RNG."""
+    layers: list[nn.Module] = []
+    c_in = 3
+    for c in channels:
+        layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
+        c_in = c
+    return nn.Sequential(*layers)
 
-    def __init__(self, config: "CNNConfig", seed: int):
+
+class CNNEncoder(Encoder):
+    def __init__(self, config: "CNNConfig", net: nn.Sequential, weights_id: str):
         super().__init__(config)
-        layers: list[nn.Module] = []
-        c_in = 3
-        with seeded(seed):
-            for c in config.channels:
-                layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
-                c_in = c
-            self.net = nn.Sequential(*layers)
-        self._weights_id = f"scratch-seed{seed}"
+        self.net = net
+        self._weights_id = weights_id
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         return frames.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
@@ -48,6 +50,7 @@ class CNNConfig(EncoderConfig):
     #: Output channels of the stride-2 3x3 convolutions.
     channels: tuple = (32, 64, 128, 128)
     backbone: ClassVar[str] = "CNN (scratch)"
+    frozen: ClassVar[bool] = False  # trained with the policy
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -57,11 +60,13 @@ class CNNConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return {"encoder": self.name, "looks_in": "(trained from scratch: no weights)", "found": True}
 
-    def build(self, model_size: str, seed: int = 0) -> CNNEncoder:
-        # The same small net at both sizes: it has no pretrained version to stand in for.
-        if model_size not in ("tiny", "full"):
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        return CNNEncoder(self, seed)
+    def pick_weights(self, model_size: str, seed: int):
+        # The same small net at both sizes, from the seed: it has no pretrained version to stand in for.
+        with seeded(seed):
+            return build_net(self.channels), f"scratch-seed{seed}"
+
+    def wrap(self, net, weights_id: str) -> CNNEncoder:
+        return CNNEncoder(self, net, weights_id)
 
 
 ENCODERS.register(CNNConfig(name="cnn"))

@@ -15,8 +15,8 @@ import torch
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import TINY_INPUT, IMAGENET_MEAN, IMAGENET_STD, locate_folder, pixels, report_from, tokens_to_map, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import TINY_INPUT, IMAGENET_MEAN, IMAGENET_STD, locate_folder, pixels, report_from, tokens_to_map
+from encoders.base import Encoder, EncoderConfig
 
 #: facebook/dinov2-{small,base,large} config.json (image_size 518: the 37x37 position grid of pretraining).
 FULL = {
@@ -44,7 +44,6 @@ class Dinov2Encoder(Encoder):
         self.input_sides = tuple(input_sides) or (config.resize, config.crop)
         self.model = model
         self._weights_id = weights_id
-        freeze(self)
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         resize, crop = self.input_sides
@@ -73,23 +72,30 @@ class Dinov2EncoderConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"hub id {self.default_id()} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> Dinov2Encoder:
-        from transformers import Dinov2Model
-
+    def validate(self) -> None:
         if self.size not in FULL:
             raise UserError(f"unknown DINOv2 size {self.size!r}", f"choose one of {', '.join(FULL)}")
-        if model_size == "tiny" or (model_size == "full" and wants_random(self)):
-            with seeded(seed):
-                model = Dinov2Model(dinov2_config(self.size, model_size))
-            wid = f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}"
-        elif model_size == "full":
-            folder = self.locate()
-            model = Dinov2Model.from_pretrained(str(folder))
-            wid = str(folder)
-        else:
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        side = TINY_INPUT - TINY_INPUT % 14
-        return Dinov2Encoder(self, model, wid, (side, side) if model_size == "tiny" else ())
+
+    def build_tiny(self, seed: int):
+        from transformers import Dinov2Model
+
+        side = TINY_INPUT - TINY_INPUT % 14  # the tiny profile's frames: 56 = 4 patches of 14
+        return Dinov2Model(dinov2_config(self.size, "tiny")), (side, side)
+
+    def build_random_full(self, seed: int):
+        from transformers import Dinov2Model
+
+        return Dinov2Model(dinov2_config(self.size, "full")), ()
+
+    def load_full(self):
+        from transformers import Dinov2Model
+
+        folder = self.locate()
+        return (Dinov2Model.from_pretrained(str(folder)), ()), str(folder)
+
+    def wrap(self, parts, weights_id: str) -> Dinov2Encoder:
+        model, input_sides = parts
+        return Dinov2Encoder(self, model, weights_id, input_sides)
 
 
 for _size in ("small", "base", "large"):

@@ -36,7 +36,6 @@ VAE's own small std on top of eps), times ``scaling_factor`` (0.18215).
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -47,8 +46,8 @@ from torch import nn
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import locate_folder, report_from, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import config_digest, locate_folder, report_from
+from encoders.base import Encoder, EncoderConfig, seeded
 from encoders.tracing import TraceCache, TraceGate
 
 DEFAULT_HUB_ID = "runwayml/stable-diffusion-v1-5"
@@ -177,7 +176,6 @@ class SD15Encoder(Encoder):
         self.layers = tuple(config.layers)
         # Buffer so it follows .to(device); float64 schedule cast once to float32.
         self.register_buffer("alphas_cumprod", scheduler.alphas_cumprod.to(torch.float32).clone(), persistent=False)
-        freeze(self)
         # Plain containers (not submodules): traced graphs and the stage modules they were traced from.
         self._traces = TraceCache()
         self._stages: dict[str, nn.Module] = {}
@@ -280,17 +278,14 @@ class SD15Encoder(Encoder):
         return sum(per[n] for n in self.layers)
 
 
-def build_sd15_modules(model_size: str, seed: int = 0, folder: Path | None = None):
-    """(vae, unet): from a weights folder (full), or seeded random weights from the tiny configs (tiny) or the
-    full configs (full with ``folder=None``: counting and timing only)."""
+def build_sd15_modules(model_size: str, folder: Path | None = None):
+    """(vae, unet): from a weights folder (full), or random weights from torch's RNG (seeded by the build
+    template) from the tiny configs (tiny) or the full configs (full with ``folder=None``: counting and timing)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
     if model_size == "tiny" or folder is None:
         vae_cfg, unet_cfg = (VAE_TINY_CONFIG, UNET_TINY_CONFIG) if model_size == "tiny" else (VAE_FULL_CONFIG, UNET_FULL_CONFIG)
-        with seeded(seed):
-            vae = AutoencoderKL(**vae_cfg)
-            unet = UNet2DConditionModel(**unet_cfg)
-        return vae, unet
+        return AutoencoderKL(**vae_cfg), UNet2DConditionModel(**unet_cfg)
     # low_cpu_mem_usage=False: what diffusers falls back to without `accelerate`, said explicitly so it does
     # not print that notice on every load.
     vae = AutoencoderKL.from_pretrained(str(folder), subfolder="vae", low_cpu_mem_usage=False)
@@ -342,31 +337,32 @@ class SD15Config(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, lambda: locate_sd15(self), f"hub id {DEFAULT_HUB_ID} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> SD15Encoder:
+    # The text tower is drawn from ``seed`` afresh, not after the U-Net: the weights every record was made with.
+    def build_tiny(self, seed: int):
         from encoders.text import build_text_encoder
 
-        if model_size == "tiny":
-            vae, unet = build_sd15_modules("tiny", seed)
-            text = build_text_encoder(None, seed, hidden=UNET_TINY_CONFIG["cross_attention_dim"])
-            weights_id = f"tiny-seed{seed}"
-        elif model_size == "full" and wants_random(self):
-            from transformers import CLIPTextModel
+        vae, unet = build_sd15_modules("tiny")
+        return vae, unet, build_text_encoder(None, seed, hidden=UNET_TINY_CONFIG["cross_attention_dim"])
 
-            from encoders.text import ClipTextEncoder, OpenClipBPE, tiny_text_config
+    def build_random_full(self, seed: int):
+        from transformers import CLIPTextModel
 
-            vae, unet = build_sd15_modules("full", seed)
-            with seeded(seed):  # CLIP ViT-L/14's text config: 768 wide, 12 layers, 12 heads, MLP 3072
-                text = ClipTextEncoder(CLIPTextModel(tiny_text_config(hidden=768, layers=12, heads=12)), OpenClipBPE())
-            weights_id = f"random-full-seed{seed}"
-        elif model_size == "full":
-            folder = locate_sd15(self)
-            vae, unet = build_sd15_modules("full", folder=folder)
-            text = build_text_encoder(folder)
-            digest = hashlib.sha1(json.dumps(dict(unet.config), sort_keys=True, default=str).encode()).hexdigest()[:8]
-            weights_id = f"{folder}:{digest}"
-        else:
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        return SD15Encoder(self, vae, unet, text, sd15_schedule(), weights_id)
+        from encoders.text import ClipTextEncoder, OpenClipBPE, tiny_text_config
+
+        vae, unet = build_sd15_modules("full")
+        with seeded(seed):  # CLIP ViT-L/14's text config: 768 wide, 12 layers, 12 heads, MLP 3072
+            text = ClipTextEncoder(CLIPTextModel(tiny_text_config(hidden=768, layers=12, heads=12)), OpenClipBPE())
+        return vae, unet, text
+
+    def load_full(self):
+        from encoders.text import build_text_encoder
+
+        folder = locate_sd15(self)
+        vae, unet = build_sd15_modules("full", folder=folder)
+        return (vae, unet, build_text_encoder(folder)), f"{folder}:{config_digest(unet)}"
+
+    def wrap(self, parts, weights_id: str) -> SD15Encoder:
+        return SD15Encoder(self, *parts, sd15_schedule(), weights_id)
 
 
 ENCODERS.register(SD15Config(name="sd15"))

@@ -30,8 +30,6 @@ Full size (stabilityai/stable-diffusion-3-medium-diffusers configs, counted on t
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, ClassVar, Literal
@@ -42,8 +40,8 @@ from torch import nn
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import locate_folder, report_from, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import config_digest, locate_folder, report_from
+from encoders.base import Encoder, EncoderConfig
 
 DEFAULT_HUB_ID = "stabilityai/stable-diffusion-3-medium-diffusers"
 _W = ("{d}/diffusion_pytorch_model.safetensors", "{d}/diffusion_pytorch_model.fp16.safetensors",
@@ -195,20 +193,19 @@ def _hf_tokenizers(folder: Path, t5_length: int):
             pad(tok_t5, t5_length) if tok_t5 is not None else (lambda p: [0] * t5_length)], labels
 
 
-def build_sd3_modules(model_size: str, seed: int = 0, folder: Path | None = None, t5: bool = True,
-                      t5_length: int = 256):
-    """(vae, transformer, text): from a weights folder, or seeded random weights (tiny or full configs)."""
+def build_sd3_modules(model_size: str, folder: Path | None = None, t5: bool = True, t5_length: int = 256):
+    """(vae, transformer, text): from a weights folder, or random weights from torch's RNG (seeded by the build
+    template) from the tiny or full configs."""
     from diffusers import AutoencoderKL, SD3Transformer2DModel
     from transformers import CLIPTextModelWithProjection, T5Config, T5EncoderModel
 
     if folder is None:
         tiny = model_size == "tiny"
-        with seeded(seed):
-            vae = AutoencoderKL(**(VAE_TINY_CONFIG if tiny else VAE_FULL_CONFIG))
-            transformer = SD3Transformer2DModel(**(TRANSFORMER_TINY_CONFIG if tiny else TRANSFORMER_FULL_CONFIG))
-            clip_l = CLIPTextModelWithProjection(_clip_config(CLIP_TINY if tiny else CLIP_L_FULL))
-            clip_g = CLIPTextModelWithProjection(_clip_config(CLIP_TINY if tiny else CLIP_G_FULL))
-            t5_model = T5EncoderModel(T5Config(**(T5_TINY if tiny else T5_FULL))) if t5 else None
+        vae = AutoencoderKL(**(VAE_TINY_CONFIG if tiny else VAE_FULL_CONFIG))
+        transformer = SD3Transformer2DModel(**(TRANSFORMER_TINY_CONFIG if tiny else TRANSFORMER_FULL_CONFIG))
+        clip_l = CLIPTextModelWithProjection(_clip_config(CLIP_TINY if tiny else CLIP_L_FULL))
+        clip_g = CLIPTextModelWithProjection(_clip_config(CLIP_TINY if tiny else CLIP_G_FULL))
+        t5_model = T5EncoderModel(T5Config(**(T5_TINY if tiny else T5_FULL))) if t5 else None
         tokenizers, labels = _tiny_tokenizers(t5_length)
     else:
         from encoders.svd import variant_kwargs
@@ -241,7 +238,6 @@ class SD3Encoder(Encoder):
         if bad:
             raise UserError(f"SD 3 block(s) {bad} out of range for encoder {config.name!r}",
                             f"choose indices in -{n}..{n - 1} (-1: the last block)")
-        freeze(self)
 
     @property
     def text(self) -> SD3Text:
@@ -351,19 +347,21 @@ class SD3Config(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"hub id {DEFAULT_HUB_ID} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> SD3Encoder:
-        kw = dict(t5=bool(self.t5), t5_length=int(self.t5_max_length))
-        if model_size == "tiny":
-            mods, weights_id = build_sd3_modules("tiny", seed, **kw), f"tiny-seed{seed}"
-        elif model_size == "full" and wants_random(self):
-            mods, weights_id = build_sd3_modules("full", seed, **kw), f"random-full-seed{seed}"
-        elif model_size == "full":
-            folder = self.locate()
-            mods = build_sd3_modules("full", folder=folder, **kw)
-            digest = hashlib.sha1(json.dumps(dict(mods[1].config), sort_keys=True, default=str).encode()).hexdigest()[:8]
-            weights_id = f"{folder}:{digest}"
-        else:
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
+    def _text_options(self) -> dict:
+        return dict(t5=bool(self.t5), t5_length=int(self.t5_max_length))
+
+    def build_tiny(self, seed: int):
+        return build_sd3_modules("tiny", **self._text_options())
+
+    def build_random_full(self, seed: int):
+        return build_sd3_modules("full", **self._text_options())
+
+    def load_full(self):
+        folder = self.locate()
+        mods = build_sd3_modules("full", folder=folder, **self._text_options())
+        return mods, f"{folder}:{config_digest(mods[1])}"
+
+    def wrap(self, mods, weights_id: str) -> SD3Encoder:
         return SD3Encoder(self, *mods, weights_id)
 
 

@@ -15,10 +15,9 @@ from typing import ClassVar
 import torch
 import torch.nn.functional as F
 
-from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import locate_folder, report_from, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import locate_folder, report_from
+from encoders.base import Encoder, EncoderConfig
 from encoders.sd15 import DEFAULT_HUB_ID, SD15_SCALING_FACTOR, VAE_FULL_CONFIG, VAE_TINY_CONFIG
 
 EXPECTED = ["vae/config.json"]
@@ -31,7 +30,6 @@ class SDVAEEncoder(Encoder):
         self.vae = vae
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", SD15_SCALING_FACTOR))
         self._weights_id = weights_id
-        freeze(self)
 
     @torch.no_grad()
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
@@ -62,18 +60,24 @@ class SDVAEConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"ORCA_WEIGHTS_SD15, then hub id {DEFAULT_HUB_ID}")
 
-    def build(self, model_size: str, seed: int = 0) -> SDVAEEncoder:
+    def build_tiny(self, seed: int):
         from diffusers import AutoencoderKL
 
-        if model_size not in ("tiny", "full"):
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        if model_size == "tiny" or wants_random(self):
-            with seeded(seed):
-                vae = AutoencoderKL(**(VAE_TINY_CONFIG if model_size == "tiny" else VAE_FULL_CONFIG))
-            return SDVAEEncoder(self, vae, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
+        return AutoencoderKL(**VAE_TINY_CONFIG)
+
+    def build_random_full(self, seed: int):
+        from diffusers import AutoencoderKL
+
+        return AutoencoderKL(**VAE_FULL_CONFIG)
+
+    def load_full(self):
+        from diffusers import AutoencoderKL
+
         folder = self.locate()
-        return SDVAEEncoder(self, AutoencoderKL.from_pretrained(str(folder), subfolder="vae",
-                                                                  low_cpu_mem_usage=False), str(folder))
+        return AutoencoderKL.from_pretrained(str(folder), subfolder="vae", low_cpu_mem_usage=False), str(folder)
+
+    def wrap(self, vae, weights_id: str) -> SDVAEEncoder:
+        return SDVAEEncoder(self, vae, weights_id)
 
 
 ENCODERS.register(SDVAEConfig(name="sd-vae"))

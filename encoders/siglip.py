@@ -17,8 +17,8 @@ import torch
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import TINY_INPUT, HALF, locate_folder, pixels, report_from, tokens_to_map, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import TINY_INPUT, HALF, locate_folder, pixels, report_from, tokens_to_map
+from encoders.base import Encoder, EncoderConfig
 
 #: vision_config of the released checkpoints.
 FULL = {
@@ -31,12 +31,18 @@ TINY = dict(hidden_size=64, intermediate_size=256, num_hidden_layers=2, num_atte
 WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
+def random_tower(arch: dict):
+    """The vision tower of ``arch`` with random weights, without the attention-pooling head."""
+    from transformers import SiglipVisionConfig, SiglipVisionModel
+
+    return SiglipVisionModel(SiglipVisionConfig(**arch, vision_use_head=False))
+
+
 class SiglipEncoder(Encoder):
     def __init__(self, config: "SiglipConfig", model, weights_id: str):
         super().__init__(config)
         self.model = model
         self._weights_id = weights_id
-        freeze(self)
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         size = int(self.model.config.image_size)
@@ -60,25 +66,25 @@ class SiglipConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"hub id {self.hub_id} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> SiglipEncoder:
-        from transformers import SiglipVisionConfig, SiglipVisionModel
-
+    def validate(self) -> None:
         if self.hub_id not in FULL:
             raise UserError(f"unknown SigLIP checkpoint {self.hub_id!r}", f"choose one of {', '.join(FULL)}")
-        arch = FULL[self.hub_id]
-        if model_size == "tiny" or (model_size == "full" and wants_random(self)):
-            cfg = {**arch, **TINY} if model_size == "tiny" else arch
-            with seeded(seed):
-                model = SiglipVisionModel(SiglipVisionConfig(**cfg, vision_use_head=False))
-            wid = f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}"
-        elif model_size == "full":
-            folder = self.locate()
-            # The checkpoint may be the two-tower SiglipModel: SiglipVisionModel reads its vision_config.
-            model = SiglipVisionModel.from_pretrained(str(folder), vision_use_head=False)
-            wid = str(folder)
-        else:
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        return SiglipEncoder(self, model, wid)
+
+    def build_tiny(self, seed: int):
+        return random_tower({**FULL[self.hub_id], **TINY})
+
+    def build_random_full(self, seed: int):
+        return random_tower(FULL[self.hub_id])
+
+    def load_full(self):
+        from transformers import SiglipVisionModel
+
+        folder = self.locate()
+        # The checkpoint may be the two-tower SiglipModel: SiglipVisionModel reads its vision_config.
+        return SiglipVisionModel.from_pretrained(str(folder), vision_use_head=False), str(folder)
+
+    def wrap(self, model, weights_id: str) -> SiglipEncoder:
+        return SiglipEncoder(self, model, weights_id)
 
 
 ENCODERS.register(SiglipConfig(name="siglip"))

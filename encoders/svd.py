@@ -30,8 +30,6 @@ VAE encoder + image encoder + U-Net up to mid = 1335.70M (``bench.params.counted
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,8 +40,8 @@ import torch.nn.functional as F
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import CLIP_MEAN, CLIP_STD, TINY_INPUT, locate_folder, report_from, wants_random
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+from encoders._common import CLIP_MEAN, CLIP_STD, TINY_INPUT, config_digest, locate_folder, report_from
+from encoders.base import Encoder, EncoderConfig
 
 DEFAULT_HUB_ID = "stabilityai/stable-video-diffusion-img2vid-xt"
 EXPECTED_FILES = ["unet/config.json", "vae/config.json", "image_encoder/config.json"]
@@ -82,17 +80,17 @@ IMAGE_TINY_CONFIG = dict(hidden_size=32, intermediate_size=64, num_hidden_layers
                          patch_size=8, image_size=TINY_INPUT, projection_dim=32, hidden_act="gelu")
 
 
-def build_svd_modules(model_size: str, seed: int = 0, folder: Path | None = None):
-    """(vae, unet, image_encoder): from a weights folder, or seeded random weights from the tiny or full configs."""
+def build_svd_modules(model_size: str, folder: Path | None = None):
+    """(vae, unet, image_encoder): from a weights folder, or random weights from torch's RNG (seeded by the build
+    template) from the tiny or full configs."""
     from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
     from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
 
     if folder is None:
         tiny = model_size == "tiny"
-        with seeded(seed):
-            vae = AutoencoderKLTemporalDecoder(**(VAE_TINY_CONFIG if tiny else VAE_FULL_CONFIG))
-            unet = UNetSpatioTemporalConditionModel(**(UNET_TINY_CONFIG if tiny else UNET_FULL_CONFIG))
-            image = CLIPVisionModelWithProjection(CLIPVisionConfig(**(IMAGE_TINY_CONFIG if tiny else IMAGE_FULL_CONFIG)))
+        vae = AutoencoderKLTemporalDecoder(**(VAE_TINY_CONFIG if tiny else VAE_FULL_CONFIG))
+        unet = UNetSpatioTemporalConditionModel(**(UNET_TINY_CONFIG if tiny else UNET_FULL_CONFIG))
+        image = CLIPVisionModelWithProjection(CLIPVisionConfig(**(IMAGE_TINY_CONFIG if tiny else IMAGE_FULL_CONFIG)))
         # AlphaBlender's mix_factor is made by torch.Tensor([...]), which ignores a device context (meta
         # builds for counting): put it where everything else is.
         unet.to(torch.get_default_device())
@@ -131,7 +129,6 @@ class SVDEncoder(Encoder):
         self.layers = tuple(config.layers)
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", SCALING_FACTOR))
         self.clip_size = int(image_encoder.config.image_size)
-        freeze(self)
 
     def _device(self) -> torch.device:
         return next(self.unet.parameters()).device
@@ -221,18 +218,18 @@ class SVDConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, lambda: locate_svd(self), f"hub id {DEFAULT_HUB_ID} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> SVDEncoder:
-        if model_size == "tiny":
-            mods, weights_id = build_svd_modules("tiny", seed), f"tiny-seed{seed}"
-        elif model_size == "full" and wants_random(self):
-            mods, weights_id = build_svd_modules("full", seed), f"random-full-seed{seed}"
-        elif model_size == "full":
-            folder = locate_svd(self)
-            mods = build_svd_modules("full", folder=folder)
-            digest = hashlib.sha1(json.dumps(dict(mods[1].config), sort_keys=True, default=str).encode()).hexdigest()[:8]
-            weights_id = f"{folder}:{digest}"
-        else:
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
+    def build_tiny(self, seed: int):
+        return build_svd_modules("tiny")
+
+    def build_random_full(self, seed: int):
+        return build_svd_modules("full")
+
+    def load_full(self):
+        folder = locate_svd(self)
+        mods = build_svd_modules("full", folder=folder)
+        return mods, f"{folder}:{config_digest(mods[1])}"
+
+    def wrap(self, mods, weights_id: str) -> SVDEncoder:
         return SVDEncoder(self, *mods, weights_id)
 
 

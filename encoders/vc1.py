@@ -21,11 +21,10 @@ from typing import ClassVar
 
 import torch
 
-from bench.errors import UserError
 from bench.registry import ENCODERS
 from encoders._common import (TINY_INPUT, IMAGENET_MEAN, IMAGENET_STD, load_state_dict_file, load_strict, pixels, report_from,
-                              tokens_to_map, unwrap, wants_random)
-from encoders.base import Encoder, EncoderConfig, freeze, resolve_weights_file, seeded
+                              tokens_to_map, unwrap)
+from encoders.base import Encoder, EncoderConfig, resolve_weights_file
 
 CHECKPOINT = "vc1_vitl.pth"
 FULL = dict(patch_size=16, embed_dim=1024, depth=24, num_heads=16)
@@ -69,7 +68,6 @@ class VC1Encoder(Encoder):
         super().__init__(config)
         self.model = model
         self._weights_id = weights_id
-        freeze(self)
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         crop = int(self.model.patch_embed.img_size[0])
@@ -94,18 +92,21 @@ class VC1Config(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"the checkpoint file {CHECKPOINT}")
 
-    def build(self, model_size: str, seed: int = 0) -> VC1Encoder:
-        if model_size not in ("tiny", "full"):
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        if model_size == "tiny" or wants_random(self):
-            with seeded(seed):
-                model = build_vit(model_size, None if model_size == "tiny" else self.crop)
-            return VC1Encoder(self, model, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
+    def build_tiny(self, seed: int):
+        return build_vit("tiny")
+
+    def build_random_full(self, seed: int):
+        return build_vit("full", self.crop)
+
+    def load_full(self):
         path = self.locate()
         raw = unwrap(load_state_dict_file(path))
         model = build_vit("full", self.crop, arch_from_state(raw))
         load_strict(model, vc1_state_dict(raw, model), str(path), self.name)
-        return VC1Encoder(self, model, str(path))
+        return model, str(path)
+
+    def wrap(self, model, weights_id: str) -> VC1Encoder:
+        return VC1Encoder(self, model, weights_id)
 
 
 ENCODERS.register(VC1Config(name="vc1"))

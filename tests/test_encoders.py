@@ -12,6 +12,7 @@ import torch
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
+from encoders.base import Encoder, EncoderConfig
 
 PIXEL = [n for n in ENCODERS.names() if type(ENCODERS.get(n)).uses_pixels]
 TRAINABLE = {"cnn"}  # tabula rasa: trained with the policy
@@ -98,6 +99,68 @@ def test_missing_weights_raise_user_error_naming_files(name, tmp_path):
     with pytest.raises(UserError) as e:  # a folder without the files: they are named
         dataclasses.replace(cfg, weights=str(empty)).build("full")
     assert FILE_RE.search(str(e.value)), str(e.value)
+
+
+class _Probe(torch.nn.Module):
+    def __init__(self, n: int):
+        super().__init__()
+        self.lin = torch.nn.Linear(n, n)
+
+
+@dataclasses.dataclass(frozen=True)
+class _TemplateConfig(EncoderConfig):
+    """An encoder written with the build template's hooks only."""
+
+    width: int = 4
+
+    def validate(self):
+        if self.width < 1:
+            raise UserError(f"bad width {self.width}", "use a positive width")
+
+    def build_tiny(self, seed):
+        return _Probe(self.width)
+
+    def build_random_full(self, seed):
+        return _Probe(2 * self.width)
+
+    def load_full(self):
+        if not self.weights:
+            raise UserError("no weights", "set encoder.weights")
+        return _Probe(3 * self.width), f"loaded:{self.weights}"
+
+    def wrap(self, part, weights_id):
+        enc = _TemplateEncoder(self)
+        enc.part, enc._weights_id = part, weights_id
+        return enc
+
+
+class _TemplateEncoder(Encoder):
+    def features(self, prepared, context=None):
+        return prepared
+
+
+def test_build_template_seeds_picks_weights_and_freezes():
+    from encoders._common import random_full_weights
+
+    cfg = _TemplateConfig(name="template-probe")
+    rng = torch.random.get_rng_state()
+    a, b, other = cfg.build("tiny", seed=3), cfg.build("tiny", seed=3), cfg.build("tiny", seed=4)
+    assert torch.equal(torch.random.get_rng_state(), rng), "a seeded build moved the caller's RNG"
+    assert a.weights_id() == "tiny-seed3" and other.weights_id() == "tiny-seed4"
+    assert torch.equal(a.part.lin.weight, b.part.lin.weight) and not torch.equal(a.part.lin.weight, other.part.lin.weight)
+    assert not a.training and not any(p.requires_grad for p in a.parameters())
+    rnd = dataclasses.replace(cfg, weights="random").build("full", seed=3)
+    assert rnd.weights_id() == "random-full-seed3" and rnd.part.lin.in_features == 8
+    with random_full_weights():
+        assert cfg.build("full", seed=5).weights_id() == "random-full-seed5"
+    loaded = dataclasses.replace(cfg, weights="somewhere").build("full")
+    assert loaded.weights_id() == "loaded:somewhere" and loaded.part.lin.in_features == 12 and not loaded.training
+    with pytest.raises(UserError, match="no weights"):
+        cfg.build("full")
+    with pytest.raises(UserError, match="model_size"):
+        cfg.build("huge")
+    with pytest.raises(UserError, match="bad width"):
+        dataclasses.replace(cfg, width=0).build("tiny")
 
 
 def test_weights_command_lists_every_encoder(capsys):

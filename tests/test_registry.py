@@ -43,6 +43,13 @@ def test_task_declares_its_protocol(name):
     assert task.metric_rule()
 
 
+@pytest.mark.parametrize("name", [n for n in ENCODERS.names() if type(ENCODERS.get(n)).uses_pixels])
+def test_encoder_refuses_unknown_model_size_before_building(name):
+    """The build template (encoders.base.EncoderConfig.build) checks the size before any weights are made."""
+    with pytest.raises(UserError, match="model_size"):
+        ENCODERS.get(name).build("huge")
+
+
 def test_unknown_name_names_close_matches():
     with pytest.raises(UserError) as e:
         TASKS.get("drawer-opn")
