@@ -208,7 +208,12 @@ GRIDS.register(Grid(
         Group("libero-multi", "Multi-task", ("libero-long-multitask",), ("Mean",), mean=False),
     ),
     rules_before=(3,),
-    notes="orca-bench has no LIBERO suite: every cell of this grid stays missing until one is registered.",
+    notes=("Single-task columns: one policy per task, trained on this bench's scripted demonstrations (LIBERO's "
+           "human ones cannot be downloaded here; `bench demos import` reads them). Multi-task: one shared policy "
+           "trained on the three tasks' demonstrations (`libero-long-multitask`, bench/multitask.py), its cell the "
+           "mean over the three tasks of each task's success; the task reaches the policy through the condition "
+           "(ORCA: a learnable task prompt per task, visual-prompt projection shared; VC-1, SigLIP and SCR's null "
+           "prompt tell it nothing beyond the frames). Per-task multi-task numbers are in the records (per_task)."),
 ))
 GRIDS.register(Grid(
     name="visual-prompt", paper_table="Table C", paper_label="tab:ablation",

@@ -23,16 +23,23 @@ class Registry(Generic[T]):
         self.package = package
         self.cli_hint = cli_hint
         self._entries: dict[str, T] = {}
+        self._unlisted: set[str] = set()
         self._discovered = False
 
-    def register(self, entry: T) -> T:
-        """Register a config instance under ``entry.name``; returns it so modules can keep a handle."""
+    def register(self, entry: T, listed: bool = True) -> T:
+        """Register a config instance under ``entry.name``; returns it so modules can keep a handle.
+
+        An unlisted entry is found by name (``get``, ``in``) but is not among ``names()`` / iteration: a task
+        composed of listed tasks (a multi-task run, suites/multitask.py) has no simulator of its own, so the
+        listings that mean simulator tasks (demos, suite selections, the suite contract tests) skip it."""
         if not dataclasses.is_dataclass(entry) or isinstance(entry, type):
             raise TypeError(f"{self.kind} entries are dataclass instances, got {entry!r}")
         name = getattr(entry, "name")
         if name in self._entries and self._entries[name] != entry:
             raise ValueError(f"{self.kind} {name!r} registered twice with different configs")
         self._entries[name] = entry
+        if not listed:
+            self._unlisted.add(name)
         return entry
 
     def _discover(self) -> None:
@@ -53,7 +60,7 @@ class Registry(Generic[T]):
 
     def names(self) -> list[str]:
         self._discover()
-        return sorted(self._entries)
+        return sorted(n for n in self._entries if n not in self._unlisted)
 
     def __contains__(self, name: str) -> bool:
         self._discover()

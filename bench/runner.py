@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,7 @@ from bench.train import make_optimizer, train
 from suites.render import RENDER_SETTINGS
 
 __all__ = ["profile_label", "run_record_path", "checkpoint_path", "execute", "run_one", "current_ok_record",
-           "record_is_current", "protocol", "torch_threads"]
+           "record_is_current", "protocol", "torch_threads", "DataStage", "train_and_record"]
 
 
 def run_record_path(results_dir: str | Path, cfg: RunConfig) -> Path:
@@ -96,6 +97,12 @@ def _finish_record(record: dict[str, Any], schedule: "EvalSchedule", losses: lis
     if schedule.videos:
         record["videos"] = schedule.videos
     return record
+
+
+def demos_record(demos) -> dict[str, Any]:
+    """The record's account of a run's demonstrations."""
+    return {"checksum": demos.checksum(), "count": len(demos.episodes), "seeds": [e.seed for e in demos.episodes],
+            "expert": demos.meta.get("expert", {})}
 
 
 def _failed_record(cfg: RunConfig, key: RunKey, e: BaseException) -> dict[str, Any]:
@@ -162,14 +169,17 @@ def _train_budget(cfg: RunConfig, data) -> tuple[int, int]:
 def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool = False,
             video_episodes: int = 0, eval_workers: int | None = None) -> dict[str, Any]:
     """Run ``cfg`` to completion (resuming a checkpoint if one exists) and return the ok record."""
+    if getattr(cfg.task, "members", None):  # one shared policy over several tasks (suites/multitask.py)
+        from bench.multitask import execute as execute_multitask
+
+        return execute_multitask(cfg, results_dir, progress, video_episodes, eval_workers)
     from bench.demo_source import run_demos
 
     t_start = time.time()
     key = RunKey.of(cfg, results_dir)
     record = _base_record(cfg, key)
     demos = run_demos(cfg)  # profile.demo_source: generated here, or imported CortexBench episodes
-    record["demos"] = {"checksum": demos.checksum(), "count": len(demos.episodes),
-                       "seeds": [e.seed for e in demos.episodes], "expert": demos.meta.get("expert", {})}
+    record["demos"] = demos_record(demos)
     torch.manual_seed(cfg.seed)
     encoder = build_encoder(cfg)
     frames_fn = _demo_frames_fn(cfg, demos)
@@ -178,6 +188,44 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
     with autocast(cfg.profile.precision, device_type(encoder)):  # frozen features, TADP's inversion
         condition = build_condition(cfg, encoder, frames_fn, extra=condition_extra)
         data, fshape = build_tensors(cfg, demos, encoder, condition, progress=progress)
+
+    def evaluator(agent, action_dim: int) -> Evaluator:
+        spec = AgentSpec(cfg.task.name, cfg.method.name, cfg.seed, cfg.profile.name, cfg.overrides(), fshape,
+                         action_dim, condition_extra)
+        workers = eval_workers if eval_workers is not None else cfg.profile.eval_workers
+        return Evaluator(agent, cfg, spec, workers, progress=progress)
+
+    stage = DataStage(encoder, condition, data, fshape, condition_extra, probe_input(cfg, demos))
+    return train_and_record(cfg, key, record, stage, evaluator, t_start, progress, video_episodes)
+
+
+@dataclass
+class DataStage:
+    """What the training loop needs from a run's data stage."""
+
+    encoder: Any
+    #: The agent's condition (trained with the policy when learnable).
+    condition: Any
+    data: Any  # bench.data.DemoTensors
+    feature_shape: tuple
+    #: What the condition was fitted on (its cache key's extra part; checkpoints keep it for ``bench eval``).
+    condition_extra: dict
+    #: One raw input for Table F's counts and latency (``bench.params.probe_input``).
+    probe: torch.Tensor
+    #: The condition one frame runs through for those counts and that latency (default: ``condition``).
+    frame_condition: Any = None
+
+    def __post_init__(self):
+        if self.frame_condition is None:
+            self.frame_condition = self.condition
+
+
+def train_and_record(cfg: RunConfig, key: RunKey, record: dict[str, Any], stage: DataStage, evaluator,
+                     t_start: float, progress: bool = False, video_episodes: int = 0) -> dict[str, Any]:
+    """Agent, optimizer, resume point, behaviour cloning with the evaluation schedule, final checkpoint and
+    the finished record.  ``evaluator(agent, action_dim)`` makes the ``Evaluator`` (or one with its
+    interface: ``__call__(episodes, video_episodes)``, ``last_ms_per_frame``, a context manager)."""
+    encoder, condition, data, fshape = stage.encoder, stage.condition, stage.data, stage.feature_shape
     action_dim = int(data.actions.shape[1])
     agent = build_agent(cfg, encoder, condition, fshape, action_dim)
     optimizer = make_optimizer(agent, cfg.profile.lr)
@@ -185,7 +233,7 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
                        "frozen_params": sum(p.numel() for p in agent.parameters() if not p.requires_grad),
                        "samples": len(data), "cached_features": data.cached_features, "feature_shape": list(fshape),
                        # Table F's counts: the modules that run on a frame, text encoder excluded (bench/params.py).
-                       "counted_params": counted_parameters(encoder, condition, probe_input(cfg, demos))}
+                       "counted_params": counted_parameters(encoder, stage.frame_condition, stage.probe)}
     steps_per_epoch, batch_size = _train_budget(cfg, data)
     record["train"].update(steps_per_epoch=steps_per_epoch, batch_size=batch_size)
 
@@ -193,14 +241,11 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
     resume = checkpointer.resume(agent, optimizer)
     if resume.epoch:
         record["resumed_from_epoch"] = resume.epoch
-    spec = AgentSpec(cfg.task.name, cfg.method.name, cfg.seed, cfg.profile.name, cfg.overrides(), fshape, action_dim,
-                     condition_extra)
-    workers = eval_workers if eval_workers is not None else cfg.profile.eval_workers
-    tracker = Tracker(cfg.logging, key.name, Path(results_dir), cfg.to_dict())
+    tracker = Tracker(cfg.logging, key.name, Path(key.results_dir), cfg.to_dict())
     if tracker.where:
         record["logging"] = tracker.where
-    with Evaluator(agent, cfg, spec, workers, progress=progress) as evaluator:
-        schedule = EvalSchedule(cfg, key, evaluator, tracker, checkpointer, agent, optimizer, video_episodes,
+    with evaluator(agent, action_dim) as ev:
+        schedule = EvalSchedule(cfg, key, ev, tracker, checkpointer, agent, optimizer, video_episodes,
                                 resume.evaluations)
         label = f"train {cfg.task.name}/{cfg.method.name}/seed{cfg.seed}" if progress else ""
         try:
@@ -209,11 +254,11 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
                            after_epoch=schedule, progress=label)
         finally:
             tracker.close()
-    checkpointer.save_final(cfg, agent, fshape, action_dim, condition_extra)
+    checkpointer.save_final(cfg, agent, fshape, action_dim, stage.condition_extra)
     _finish_record(record, schedule, losses, data.timings, t_start)
     # Table F's "Time": one frame's representation at batch 1, in the profile's precision.
     record["timings"]["ms_per_frame_batch1"] = round(
-        frame_latency_ms(encoder, condition, probe_input(cfg, demos), cfg.profile.precision), 3)
+        frame_latency_ms(encoder, stage.frame_condition, stage.probe, cfg.profile.precision), 3)
     checkpointer.clear_partial()
     return record
 
