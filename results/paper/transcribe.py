@@ -23,7 +23,8 @@ sys.path.insert(0, str(HERE.parent.parent))
 
 from bench.grids import GRIDS, Grid  # noqa: E402
 
-DEFAULT_PAPER = "/work/shared/paper/000_67a7f1b613789d97.txt"
+#: The paper's text beside the repository (../shared/paper/ on the project's machines); or give its path.
+DEFAULT_PAPER = str(HERE.parent.parent.parent / "shared" / "paper" / "000_67a7f1b613789d97.txt")
 FIELDS = ("table", "paper_table", "method", "row_label", "paper_row", "suite", "task", "column_label", "mean", "std", "bold",
           "as_printed")
 PARAM_FIELDS = ("table", "paper_table", "method", "row_label", "paper_row", "quantity", "value", "unit", "as_printed")
