@@ -190,8 +190,10 @@ def test_full_size_counts_match_table3():  # ~6 s: SD 1.5 and ViT-L built on the
     rows = {"scr_full": "scr-finetune", "scr_lora": "scr-lora", "vc1_full": "vc1-finetune",
             "vc1_adapter": "vc1-roboadapter"}
     ft = {k: params.method_counts(m)["learnable"] for k, m in rows.items()}
+    from bench.paper import paper_value
+
     got = {k: round(v / 1e6, 1) for k, v in ft.items()}
-    assert got == {"scr_full": 346.7, "scr_lora": 4.6, "vc1_full": 302.3, "vc1_adapter": 18.0}, ft
+    assert got == {k: paper_value("table3", m, "learnable_params") for k, m in rows.items()}, ft  # results/paper
     assert ft["scr_lora"] == 50 * 91_392  # rank x (per-rank cost of q,k,v,out over the 14 attentions)
     assert ft["vc1_adapter"] == 24 * (2 * 1024 * 366 + 366 + 1024)
 
