@@ -12,7 +12,9 @@ resize of the short side to 256, centre crop 224, ImageNet mean/std).  Weights: 
 ``model.safetensors`` (default hub id theaiinstitute/theia-base-patch16-224-cdiv); tensors under
 ``backbone.model.`` are the ViT (``RobotVisionFM.backbone`` = ``DeiT``, whose ``.model`` is the ViTModel),
 ``translator.*`` are dropped.  That key layout is read from Theia's source, not from a downloaded file:
-a checkpoint that does not match fails with the missing/unexpected keys named.
+a checkpoint that does not match fails with the missing/unexpected keys named.  The ViT's shapes are read
+from the tensors (``arch_from_state``), so the small distilled checkpoint of ``bench pretrain theia-small``
+(``weights/theia-small``, same key layout, card-checked) loads through this same path.
 """
 from __future__ import annotations
 
@@ -35,17 +37,36 @@ TINY = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermed
 WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
-def build_vit(model_size: str):
+def build_vit(model_size: str, arch: dict | None = None):
     from transformers import ViTConfig, ViTModel
 
     cfg = ViTConfig(**{"patch_size": 16, "image_size": 224, "qkv_bias": True, "layer_norm_eps": 1e-12,
-                       "hidden_act": "gelu", **(TINY if model_size == "tiny" else FULL)})
+                       "hidden_act": "gelu", **(arch or (TINY if model_size == "tiny" else FULL))})
     return ViTModel(cfg, add_pooling_layer=False)
 
 
 def theia_state_dict(path: Path) -> dict[str, torch.Tensor]:
     state = load_state_dict_file(path)
     return {k[len(PREFIX):]: v for k, v in state.items() if k.startswith(PREFIX)}
+
+
+def arch_from_state(state: dict[str, torch.Tensor]) -> dict:
+    """The ViT arch of a backbone state dict from its tensor shapes (heads at DeiT's 64 channels each), so the
+    small checkpoint of ``bench pretrain theia-small`` loads as the released Theia-B/16 does (``FULL``, 224 px).
+    Layer names of transformers 5 (``layers.N.mlp.fc1``) and 4 (``encoder.layer.N.intermediate.dense``) are read.
+    A state without these tensors gets ``FULL``: ``load_strict`` then names what is missing."""
+    import re
+
+    layer = {int(m.group(1)) for k in state if (m := re.match(r"(?:encoder\.)?layers?\.(\d+)\.", k))}
+    fc1 = [state[k] for k in ("layers.0.mlp.fc1.weight", "encoder.layer.0.intermediate.dense.weight") if k in state]
+    need = ("embeddings.cls_token", "embeddings.patch_embeddings.projection.weight", "embeddings.position_embeddings")
+    if not layer or not fc1 or not all(k in state for k in need):
+        return FULL
+    width = int(state["embeddings.cls_token"].shape[-1])
+    patch = int(state["embeddings.patch_embeddings.projection.weight"].shape[-1])
+    side = int(round((state["embeddings.position_embeddings"].shape[1] - 1) ** 0.5))
+    return dict(hidden_size=width, num_hidden_layers=1 + max(layer), num_attention_heads=max(1, width // 64),
+                intermediate_size=int(fc1[0].shape[0]), patch_size=patch, image_size=side * patch)
 
 
 class TheiaEncoder(Encoder):
@@ -82,8 +103,9 @@ class TheiaConfig(EncoderConfig):
                 model = build_vit(model_size)
             return TheiaEncoder(self, model, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
         path = self.locate()
-        model = build_vit("full")
-        load_strict(model, theia_state_dict(path), str(path), self.name)
+        state = theia_state_dict(path)
+        model = build_vit("full", arch_from_state(state))
+        load_strict(model, state, str(path), self.name)
         return TheiaEncoder(self, model, str(path))
 
 

@@ -122,7 +122,7 @@ def tiny_weights(tmp_path_factory):
     root = tmp_path_factory.mktemp("weights")
     fast = {"clip-small": dict(steps=16, batch=16), "sd15-small": dict(steps=16, batch=16, vae_steps=16, vae_batch=8),
             "vc1-small": dict(steps=16, batch=16), "dinov2-small": dict(steps=16, batch=8),
-            "siglip-small": dict(steps=16, batch=16)}
+            "siglip-small": dict(steps=16, batch=16), "theia-small": dict(steps=16, batch=16)}
     summaries = {}
     pool = toy_pool()
     for name in order(list(fast)):
@@ -158,7 +158,7 @@ def test_recipe_outputs_load_through_the_real_loaders(tiny_weights):
                 "clip": {"weights": str(root / "clip-small")},
                 "vc1": {"weights": str(root / "vc1-small" / "vc1_small.pth"), "resize": 64, "crop": 64},
                 "dinov2-small": {"weights": str(root / "dinov2-small"), "resize": 64, "crop": 64},
-                "siglip": {"weights": str(root / "siglip-small")}}
+                "siglip": {"weights": str(root / "siglip-small")}, "theia": {"weights": str(root / "theia-small")}}
     for name, s in settings.items():
         enc = override(ENCODERS.get(name), s).build("full", FROZEN_ENCODER_SEED)
         ctx = enc.text.encode_text("") if enc.takes_context else None
@@ -168,6 +168,61 @@ def test_recipe_outputs_load_through_the_real_loaders(tiny_weights):
     sd = override(ENCODERS.get("sd15"), settings["sd15"]).build("full", 0)
     cfg = json.loads((root / "sd15-small" / "vae" / "config.json").read_text())
     assert sd.scaling_factor == pytest.approx(cfg["scaling_factor"]) and sd.scaling_factor != 0.18215
+
+
+def test_theia_distils_frozen_teachers_on_a_tiny_corpus(small_plan, tmp_path, monkeypatch):
+    """Two steps of theia-small on a tiny corpus (the corpus code, a small plan, one task) with the shipped
+    teachers: they come from their own loaders, frozen; the checkpoint has Theia's key layout, one translator
+    per teacher, and the ``theia`` encoder reads its backbone (translators dropped) with the student's shapes."""
+    from safetensors.torch import load_file
+
+    from bench.config import override
+    from bench.registry import ENCODERS, RECIPES, TASKS
+    from encoders.theia import PREFIX, build_vit
+    from pretraining.data import Pool
+    from pretraining.recipes.theia import STUDENT, TEACHERS, load_teachers
+    from pretraining.weights import WEIGHTS_ROOT as root
+
+    c = small_plan.build_task_corpus(TASKS.get("reacher-easy"), 64)
+    idx = c.split("train")
+    pool = Pool(torch.from_numpy(c.frames[idx]), torch.zeros(len(idx), dtype=torch.long), [c.captions[i] for i in idx],
+                torch.from_numpy(c.frames[c.split("val")]))
+    teachers = load_teachers(root)
+    assert set(teachers) == set(TEACHERS)
+    assert not any(p.requires_grad for t in teachers.values() for p in t.parameters())
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache"))
+    for rec in TEACHERS.values():  # teachers are read from the output folder's siblings
+        shutil.copytree(root / rec, tmp_path / "w" / rec)
+    out = tmp_path / "w" / "theia-small"
+    cfg = dataclasses.replace(RECIPES.get("theia-small"), steps=2, batch=8, warmup=1)
+    summary = cfg.run(out, pool=pool)
+    assert summary["steps"] == 2 and np.isfinite(summary["final_loss"])
+    state = load_file(str(out / "model.safetensors"))
+    assert {k[len(PREFIX):] for k in state if k.startswith(PREFIX)} == set(build_vit("full", STUDENT).state_dict())
+    assert {k.split(".")[2] for k in state if k.startswith("translator.")} == set(TEACHERS)
+    enc = override(ENCODERS.get("theia"), {"weights": str(out)}).build("full", 0)
+    assert enc.model.config.hidden_size == STUDENT["hidden_size"] and enc.model.config.image_size == 64
+    with torch.no_grad():
+        assert enc.features(enc.prepare(pool.frames[:2])).shape == (2, STUDENT["hidden_size"], 8, 8)
+
+
+def test_shipped_theia_loads_with_the_shapes_of_its_checkpoint():
+    """weights/theia-small loads through the theia encoder's real path (card checked, translators dropped), its
+    ViT shapes read from the tensors; a state without them falls back to Theia-B/16 for load_strict to judge."""
+    from bench.config import override
+    from bench.registry import ENCODERS
+    from encoders.theia import FULL, arch_from_state, build_vit
+    from pretraining.recipes.theia import STUDENT
+    from pretraining.weights import WEIGHTS_ROOT
+
+    assert arch_from_state(build_vit("full", STUDENT).state_dict()) == STUDENT
+    assert arch_from_state({"unrelated": torch.zeros(1)}) == FULL
+    enc = override(ENCODERS.get("theia"), {"weights": str(WEIGHTS_ROOT / "theia-small")}).build("full", 0)
+    assert {k: getattr(enc.model.config, k) for k in STUDENT} == STUDENT
+    assert "theia-small/model.safetensors@card:" in enc.weights_id()  # carded: caches key on the card
+    with torch.no_grad():
+        out = enc.features(enc.prepare(torch.from_numpy(toy_pool(2).frames.numpy())))
+    assert out.shape == (2, STUDENT["hidden_size"], 8, 8) and torch.isfinite(out).all()
 
 
 def test_resumed_recipe_equals_uninterrupted(tmp_path, monkeypatch):
@@ -211,7 +266,7 @@ def test_resumed_recipe_equals_uninterrupted(tmp_path, monkeypatch):
 
 
 # -- shipped weights ----------------------------------------------------------------------------------------
-SHIPPED = ["clip-small", "sd15-small", "vc1-small", "dinov2-small", "siglip-small"]
+SHIPPED = ["clip-small", "sd15-small", "vc1-small", "dinov2-small", "siglip-small", "theia-small"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
