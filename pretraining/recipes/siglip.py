@@ -5,7 +5,14 @@ Image tower: transformers ``SiglipVisionModel`` (the class ``encoders/siglip.py`
 CLIP's BPE ids (SigLIP's SentencePiece vocabulary cannot be downloaded here; the tokenizer does not change
 the objective).  Loss: -log sigmoid(z_ij * (t <x_i, y_j> + b)), z_ij = +1 for pairs with the same text, -1
 otherwise, t and b learned (init 10 and -10 as in SigLIP).  Shipped: the vision tower without its head
-(config.json + model.safetensors), the layout ``SiglipVisionModel.from_pretrained`` reads.
+(config.json + model.safetensors), the layout ``SiglipVisionModel.from_pretrained`` reads.  The encoder's
+features (``last_hidden_state``, post-layernormed patch tokens) are exactly what the head pools in training.
+
+This recipe fails its probe (results/probe: mean R^2 0.359 vs 0.389 for the random twin; the untrained
+transformers init gives 0.382); the reading: at this scale the loss pulls the pooled patch tokens toward the
+few caption buckets (task, coarse state words) and away from the joint angles the probe reads.  Retries, none beating the twin: mean-pooled tokens, 800 steps 0.344; "<name>: <phrase>"
+captions with crops, 400 steps 0.372 / 0.383 / 0.366 at steps 100 / 200 / 400; the same without crops and
+with weight decay 1e-4, 250 steps 0.374 / 0.360 at 125 / 250, and at lr 3e-4 0.365 at step 125.
 """
 from __future__ import annotations
 
