@@ -12,6 +12,7 @@ from typing import Any, Callable
 import torch
 
 from bench.config import override, split_sections
+from bench.device import resolve_device
 from bench.errors import UserError
 from bench.methods import Method
 from bench.policy import Agent, BCPolicy
@@ -99,12 +100,16 @@ def method_for(encoder: str | None, condition: str | None) -> str:
 
 def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tiny",
                 overrides: dict[str, Any] | None = None, check_weights: bool = True) -> RunConfig:
-    """Names + ``section.key`` overrides -> a typed RunConfig; UserError for anything invalid."""
+    """Names + ``section.key`` overrides -> a typed RunConfig; UserError for anything invalid.
+    ``check_weights``: the run is to happen here, so also check its weights exist and, for
+    ``profile.device`` "cuda", that this machine has CUDA."""
     spec = TASKS.get(task)
     meth = get_method(method)
     prof = get_profile(profile) if isinstance(profile, str) else profile
     sections = split_sections(overrides or {}, SECTIONS)
     prof = override(prof, sections["profile"], "profile.").validate(suites={t.suite for t in TASKS})
+    # "auto" -> the device this machine gives; "cuda" must exist when the run is to happen here.
+    prof = dataclasses.replace(prof, device=resolve_device(prof.device, require=check_weights))
     if spec.suite not in prof.demos or spec.suite not in prof.eval_episodes:
         raise UserError(f"profile {prof.name!r} sets no demos/eval_episodes for suite {spec.suite!r}",
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
@@ -149,8 +154,8 @@ def build_encoder(cfg: RunConfig):
             if not any(p.requires_grad for p in cached.parameters()):
                 _FROZEN_ENCODERS.clear()  # one at a time: a sweep worker's next group usually needs another
                 _FROZEN_ENCODERS[key] = cached
-        return cached
-    return _build_encoder(cfg)
+        return cached.to(cfg.profile.device)
+    return _build_encoder(cfg).to(cfg.profile.device)
 
 
 def _build_encoder(cfg: RunConfig):
@@ -186,7 +191,7 @@ def build_condition(cfg: RunConfig, encoder, frames: Callable[[], torch.Tensor],
     )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        return cfg.condition.build(inputs)
+        return cfg.condition.build(inputs).to(cfg.profile.device)
 
 
 def build_agent(cfg: RunConfig, encoder, condition, feature_shape: tuple[int, ...], action_dim: int) -> Agent:
@@ -195,4 +200,5 @@ def build_agent(cfg: RunConfig, encoder, condition, feature_shape: tuple[int, ..
         torch.manual_seed(cfg.seed)
         policy = BCPolicy(tuple(feature_shape), p.history, p.history_fusion, cfg.task.proprio_dim, action_dim,
                           p.policy_hidden, p.policy_layers, p.compression_channels)
-    return Agent(encoder, condition, policy, precision=p.precision)
+    agent = Agent(encoder, condition, policy.to(p.device), precision=p.precision)
+    return agent.compiled() if p.compile else agent

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from bench.cache import DiskCache
+from bench.device import device_key, feature_chunk, to_device
 from bench.frames import demo_frames
 from suites.demos import DemoSet
 
@@ -46,13 +47,17 @@ def history_index(lengths: list[int], history: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _chunked(fn, x: torch.Tensor, chunk: int = CHUNK, progress: str = "") -> torch.Tensor:
+def _chunked(fn, x: torch.Tensor, chunk: int = CHUNK, progress: str = "", device: str = "cpu") -> torch.Tensor:
+    """``fn`` over ``x`` in chunks computed on ``device`` (chunk: ``bench.device.feature_chunk``, 64 frames
+    on the CPU), the result gathered on the CPU, where the cache keeps it."""
+    if device != "cpu":
+        chunk = feature_chunk(device)
     idx = range(0, x.shape[0], chunk)
     if progress:
         from bench.progress import track
 
         idx = track(idx, progress, unit="batch")
-    return torch.cat([fn(x[i:i + chunk]) for i in idx])
+    return torch.cat([fn(to_device(x[i:i + chunk], device)).cpu() for i in idx])
 
 
 def encoder_key(cfg, encoder, probe: torch.Tensor | None = None) -> dict:
@@ -64,7 +69,8 @@ def encoder_key(cfg, encoder, probe: torch.Tensor | None = None) -> dict:
     arch = stable_hash([(k, list(v.shape)) for k, v in encoder.state_dict().items()])
     key = {"encoder": cfg.encoder.cache_key(), "weights": encoder.weights_id(), "model_size": cfg.profile.model_size,
            "architecture": arch, "finetune": cfg.method.finetune,
-           "precision": cfg.profile.precision}  # bf16 autocast changes every feature (bench/precision.py)
+           "precision": cfg.profile.precision,  # bf16 autocast changes every feature (bench/precision.py)
+           **device_key(cfg.profile.device)}  # CUDA kernels give other floats; CPU keys stay as they were
     if probe is not None:
         with torch.no_grad():
             key["prepared_shape"] = list(encoder.prepare(probe).shape[1:])
@@ -116,7 +122,8 @@ def condition_prepare_key(cfg, condition, frames_id: dict, probe: torch.Tensor) 
     frames and the condition alone, never the SD encoder's settings, so ORCA's timestep and layer
     ablations share them."""
     return {"frames": frames_id, "stage": "condition.prepare", "condition": condition_key(condition, probe),
-            "model_size": cfg.profile.model_size, "precision": getattr(cfg.profile, "precision", "fp32")}
+            "model_size": cfg.profile.model_size, "precision": getattr(cfg.profile, "precision", "fp32"),
+            **device_key(getattr(cfg.profile, "device", "cpu"))}
 
 
 def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
@@ -129,14 +136,15 @@ def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def _static_features(encoder, condition, raw: torch.Tensor, cache: DiskCache, prepared_key: dict,
-                     label: str = "") -> torch.Tensor:
+                     label: str = "", device: str = "cpu") -> torch.Tensor:
     """Features of every frame for a frozen encoder and a static condition.  When the encoder caches its
     ``prepare`` stage and the condition ignores frames, the cached stage feeds ``features`` directly."""
     if not getattr(encoder, "caches_prepared", False) or (condition is not None and condition.prepare(raw[:1]) is not None):
-        return _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label)
-    prepared = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
+        return _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label, device=device)
+    prepared = cache.get_or_compute_tensor(prepared_key,
+                                           lambda: _chunked(encoder.prepare, raw, progress=label, device=device))
     context = condition(None, 1) if condition is not None else None
-    return _chunked(lambda p: encoder.features(p, context), prepared, progress=label)
+    return _chunked(lambda p: encoder.features(p, context), prepared, progress=label, device=device)
 
 
 def trains_upstream(encoder, condition) -> bool:
@@ -159,18 +167,21 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     cond_inputs = None
     label = f"features {cfg.task.name}/{cfg.method.name}" if progress else ""
     learnable = trains_upstream(encoder, condition)
+    device = cfg.profile.device
     with torch.no_grad():
-        shape = tuple(frame_features(encoder, condition, raw[:1]).shape[1:])
+        shape = tuple(frame_features(encoder, condition, to_device(raw[:1], device)).shape[1:])
     if learnable:
-        enc_inputs = cache.get_or_compute_tensor(prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label))
+        enc_inputs = cache.get_or_compute_tensor(
+            prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label, device=device))
         if condition is not None and condition.prepare(raw[:1]) is not None:
             cond_key = condition_prepare_key(cfg, condition, frames_id, raw[:1])
-            cond_inputs = cache.get_or_compute_tensor(cond_key, lambda: _chunked(condition.prepare, raw, progress=label))
+            cond_inputs = cache.get_or_compute_tensor(
+                cond_key, lambda: _chunked(condition.prepare, raw, progress=label, device=device))
     else:
         ctx_key = condition_key(condition, raw[:1]) if condition is not None else None
         enc_inputs = cache.get_or_compute_tensor(
             {**base_key, "stage": "features", "condition": ctx_key},
-            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label))
+            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label, device))
     obs = np.concatenate([e.obs for e in demos.episodes])
     proprio = torch.from_numpy(obs[:, : cfg.task.proprio_dim]).float()
     actions = torch.from_numpy(np.concatenate([e.actions for e in demos.episodes])).float()

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from bench.data import frame_features
+from bench.device import module_device, to_device
 from bench.precision import autocast, device_type
 
 
@@ -70,22 +71,24 @@ def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], vide
         videos: list[list[np.ndarray]] = [[] for _ in range(min(video_episodes, k))]
         history = None
         model_seconds = 0.0
+        device = module_device(agent.policy)  # the lockstep batch goes there as one encoder batch
         steps = range(horizon)
         if progress:
             from bench.progress import track
 
             steps = track(steps, progress, unit="step")
         for t in steps:
-            raw = _raw_inputs(uses_pixels, envs, observations, profile.image_size)
+            raw = _raw_inputs(uses_pixels, envs, observations, profile.image_size)  # rendered on the CPU
             t0 = time.perf_counter()
             with autocast(profile.precision, device_type(agent.encoder)):
-                feats = frame_features(agent.encoder, agent.condition, raw).float()
+                feats = frame_features(agent.encoder, agent.condition, to_device(raw, device)).float()
             if history is None:  # frames before the start repeat the first frame
                 history = feats[:, None].repeat(1, h, *([1] * (feats.dim() - 1)))
             else:
                 history = torch.cat([history[:, 1:], feats[:, None]], dim=1)
-            proprio = torch.from_numpy(np.stack([o.proprio for o in observations])).float()
-            actions = agent.policy(history, proprio).numpy()
+            proprio = to_device(torch.from_numpy(np.stack([o.proprio for o in observations])).float(), device)
+            # The step's one device -> host read: the simulator needs the actions (timed with the model).
+            actions = agent.policy(history, proprio).cpu().numpy()
             model_seconds += time.perf_counter() - t0
             for i, env in enumerate(envs):
                 if i < len(videos):
@@ -165,7 +168,8 @@ class Evaluator:
         if self._pool is None:
             self._pool = cf.ProcessPoolExecutor(min(self.workers, len(groups)), mp_context=mp.get_context("spawn"),
                                                 initializer=_init_worker, initargs=(self._spec,))
-        state = {k: v.clone() for k, v in self.agent.trainable_state().items()}
+        # A CPU copy for the spawned workers (a CUDA tensor would travel as an IPC handle).
+        state = {k: v.detach().to("cpu", copy=True) for k, v in self.agent.trainable_state().items()}
         futures = [self._pool.submit(_worker_run, state, g, v) for g, v in zip(groups, videos)]
         return [r for f in futures for r in f.result()]
 

@@ -81,6 +81,17 @@ class Agent(nn.Module):
         self.policy = policy
         #: ``profile.precision`` of the learnable-condition step (bench/precision.py).
         self.precision = precision
+        self._features = self._features_eager  # ``compiled`` swaps in a torch.compile'd one
+
+    def compiled(self) -> "Agent":
+        """This agent with its training hot paths under ``torch.compile`` (``profile.compile``): the policy
+        in place (``nn.Module.compile``: state_dict keys unchanged, so checkpoints load either way) and,
+        when the condition or encoder trains, the condition + encoder forward of a step.  The frozen
+        encoder module itself is never compiled in place: a sweep worker shares it with other runs."""
+        self.policy.compile()
+        if self.trains_upstream:
+            self._features = torch.compile(self._features_eager)
+        return self
 
     @property
     def trains_upstream(self) -> bool:
@@ -94,10 +105,13 @@ class Agent(nn.Module):
         from bench.precision import autocast, device_type
 
         with autocast(self.precision, device_type(self.encoder)):
-            context = None
-            if self.condition is not None:
-                context = self.condition(cond_prepared, enc_prepared.shape[0])
-            return self.encoder.features(enc_prepared, context).float()
+            return self._features(enc_prepared, cond_prepared)
+
+    def _features_eager(self, enc_prepared: torch.Tensor, cond_prepared: torch.Tensor | None) -> torch.Tensor:
+        context = None
+        if self.condition is not None:
+            context = self.condition(cond_prepared, enc_prepared.shape[0])
+        return self.encoder.features(enc_prepared, context).float()
 
     def learnable_parameter_groups(self) -> dict[str, int]:
         groups = {

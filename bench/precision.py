@@ -15,16 +15,23 @@ from torch import nn
 PRECISIONS = ("fp32", "bf16")
 
 
-def device_type(module: nn.Module | None) -> str:
-    """"cuda" or "cpu": where ``module``'s parameters live (cpu when it has none)."""
-    p = next(module.parameters(), None) if module is not None else None
-    return "cuda" if p is not None and p.device.type == "cuda" else "cpu"
+def device_type(where: nn.Module | torch.device | str | None) -> str:
+    """"cuda" or "cpu": the type of a device (or its name), or where a module's parameters (else buffers)
+    live (cpu when it has neither): what ``autocast`` takes."""
+    if isinstance(where, (str, torch.device)):
+        kind = torch.device(where).type
+    else:
+        from bench.device import module_device
+
+        kind = module_device(where).type
+    return "cuda" if kind == "cuda" else "cpu"
 
 
-def autocast(precision: str, device: str = "cpu"):
-    """A context running ``precision``: nothing for fp32, bf16 autocast on ``device``'s type otherwise."""
+def autocast(precision: str, device: str | torch.device = "cpu"):
+    """A context running ``precision``: nothing for fp32, bf16 autocast on ``device``'s type otherwise
+    ("cuda:1" autocasts as "cuda")."""
     if precision == "fp32":
         return contextlib.nullcontext()
     if precision == "bf16":
-        return torch.autocast(device_type=device, dtype=torch.bfloat16)
+        return torch.autocast(device_type=device_type(device), dtype=torch.bfloat16)
     raise ValueError(f"unknown precision {precision!r}: use one of {PRECISIONS}")

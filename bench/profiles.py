@@ -70,6 +70,14 @@ class Profile:
     #: textual inversion): "fp32", or "bf16" autocast (bench/precision.py; measured in
     #: benchmarks/precision.py).  The policy always trains in float32.  Part of every feature-cache key.
     precision: Literal["fp32", "bf16"] = "fp32"
+    #: Where models and training run: "cpu", "cuda", or "auto" (cuda when available, resolved when the run's
+    #: config is, so a record names the device that ran it; bench/device.py).  Rendering, the simulator and
+    #: every cache stay on the CPU.  CUDA floats differ from the CPU's, so a cuda run has its own label and
+    #: its feature-cache keys name the device.
+    device: Literal["cpu", "auto", "cuda"] = "cpu"
+    #: ``torch.compile`` the policy (and, for learnable conditions, the condition + encoder forward of a
+    #: training step); measured in benchmarks/compile.py (results/perf/compile.json).
+    compile: bool = False
     #: Encoder settings this profile gives every method whose encoder has them, before the method's own
     #: options and ``--set encoder.*``.  The paper profile draws SCR's noise per image
     #: (``{"noise": "per-frame"}``, encoders/sd15.py); tiny keeps SD's shared draw.

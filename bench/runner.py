@@ -24,6 +24,7 @@ import torch
 from bench.build import RunConfig, build_agent, build_condition, build_encoder, resolve_run
 from bench.checkpoint import Checkpointer
 from bench.data import build_tensors
+from bench.device import device_key
 from bench.errors import UserError
 from bench.evaluate import AgentSpec, Evaluator, write_video
 from bench.io import check_writable_dir, set_aside
@@ -184,7 +185,7 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
     encoder = build_encoder(cfg)
     frames_fn = _demo_frames_fn(cfg, demos)
     condition_extra = {"demos": demos.checksum(), "image_size": cfg.profile.image_size,
-                       "precision": cfg.profile.precision}
+                       "precision": cfg.profile.precision, **device_key(cfg.profile.device)}
     with autocast(cfg.profile.precision, device_type(encoder)):  # frozen features, TADP's inversion
         condition = build_condition(cfg, encoder, frames_fn, extra=condition_extra)
         data, fshape = build_tensors(cfg, demos, encoder, condition, progress=progress)
@@ -195,7 +196,8 @@ def execute(cfg: RunConfig, results_dir: str | Path = "results", progress: bool 
         workers = eval_workers if eval_workers is not None else cfg.profile.eval_workers
         return Evaluator(agent, cfg, spec, workers, progress=progress)
 
-    stage = DataStage(encoder, condition, data, fshape, condition_extra, probe_input(cfg, demos))
+    stage = DataStage(encoder, condition, data, fshape, condition_extra,
+                      probe_input(cfg, demos, cfg.profile.device))
     return train_and_record(cfg, key, record, stage, evaluator, t_start, progress, video_episodes)
 
 

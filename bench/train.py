@@ -11,17 +11,21 @@ import torch
 from torch import nn
 
 from bench.data import DemoTensors
+from bench.device import module_device, to_device
 
 
-def batch_features(agent, data: DemoTensors, idx: torch.Tensor) -> torch.Tensor:
-    """(B, H, *feature_shape) for samples ``idx``; runs the learnable part once per distinct frame."""
+def batch_features(agent, data: DemoTensors, idx: torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
+    """(B, H, *feature_shape) for samples ``idx`` on ``device`` (default: the policy's); runs the learnable
+    part once per distinct frame.  Indices stay on the CPU, where the data is: gathered there, moved once."""
+    device = module_device(agent.policy) if device is None else device
     hist = data.history_index[idx]  # (B, H)
     if data.cached_features:
-        return data.enc_inputs[hist].float()  # cached in the profile's precision; the policy runs float32
+        # Cached in the profile's precision (moved at that size); the policy runs float32.
+        return to_device(data.enc_inputs[hist], device).float()
     frames, inverse = torch.unique(hist, return_inverse=True)
-    cond = data.cond_inputs[frames] if data.cond_inputs is not None else None
-    feats = agent.features(data.enc_inputs[frames], cond)
-    return feats[inverse]
+    cond = to_device(data.cond_inputs[frames], device) if data.cond_inputs is not None else None
+    feats = agent.features(to_device(data.enc_inputs[frames], device), cond)
+    return feats[to_device(inverse, device)]
 
 
 def trainable_modules(agent) -> list[nn.Module]:
@@ -42,15 +46,18 @@ def epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
     return torch.randperm(n, generator=g)
 
 
-def train_epoch(agent, data: DemoTensors, optimizer, batch_size: int, seed: int, epoch: int,
-                steps: int = 0) -> float:
+def train_steps(agent, data: DemoTensors, optimizer, batch_size: int, seed: int, epoch: int,
+                steps: int = 0) -> list[tuple[torch.Tensor, int]]:
+    """One epoch's gradient steps -> (loss, batch size) per step, the loss left on the device: no step
+    reads a device value on the host (no ``.item()``), so on CUDA the steps queue without waiting."""
     agent.encoder.eval()  # frozen statistics; a trainable encoder (tabula rasa) trains through its grads only
     for m in trainable_modules(agent):
         m.train()
     if any(p.requires_grad for p in agent.encoder.parameters()):
         agent.encoder.train()
     order = epoch_order(seed, epoch, len(data))
-    total, count = 0.0, 0
+    device = module_device(agent.policy)
+    losses: list[tuple[torch.Tensor, int]] = []
     starts = range(0, len(data), batch_size)
     if steps:
         starts = starts[:steps]
@@ -58,13 +65,24 @@ def train_epoch(agent, data: DemoTensors, optimizer, batch_size: int, seed: int,
         idx = order[start:start + batch_size]
         if idx.numel() < 2:  # BatchNorm needs two samples
             continue
-        pred = agent.policy(batch_features(agent, data, idx), data.proprio[idx])
-        loss = nn.functional.mse_loss(pred, data.actions[idx])
+        pred = agent.policy(batch_features(agent, data, idx, device), to_device(data.proprio[idx], device))
+        loss = nn.functional.mse_loss(pred, to_device(data.actions[idx], device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        total += loss.item() * idx.numel()
-        count += idx.numel()
+        losses.append((loss.detach(), idx.numel()))
+    return losses
+
+
+def train_epoch(agent, data: DemoTensors, optimizer, batch_size: int, seed: int, epoch: int,
+                steps: int = 0) -> float:
+    """The epoch's mean training loss (weighted by batch size), read from the device once."""
+    steps_done = train_steps(agent, data, optimizer, batch_size, seed, epoch, steps)
+    values = torch.stack([loss for loss, _ in steps_done]).tolist() if steps_done else []
+    total, count = 0.0, 0
+    for value, (_, n) in zip(values, steps_done):  # float64 sums in step order, as when read per step
+        total += value * n
+        count += n
     return total / max(count, 1)
 
 

@@ -27,12 +27,19 @@ def add_parser(sub):
     p.add_argument("--demos", choices=("generated", "imported"), default=None,
                    help="training demonstrations: generated (default, this bench's experts) or imported "
                         "(CortexBench episodes from `bench demos import`, frames kept); = --set profile.demo_source=...")
+    add_device_argument(p)
     p.add_argument("--results-dir", default="results")
     p.add_argument("--force", action="store_true", help="redo runs whose record exists")
     p.add_argument("--video", type=int, default=0, metavar="N", help="write videos of N episodes of the last evaluation")
     p.add_argument("--eval-workers", type=int, default=None, help="evaluation worker processes (default: profile)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or lines: only the per-run summary lines")
     return p
+
+
+def add_device_argument(p) -> None:
+    p.add_argument("--device", choices=("cpu", "auto", "cuda"), default=None,
+                   help="where models and training run: cpu (default), cuda, or auto (cuda when available); "
+                        "= --set profile.device=...")
 
 
 def parse_seeds(text: str | None, default: tuple) -> list[int]:
@@ -74,6 +81,8 @@ def collect_overrides(args) -> dict:
     overrides.update(parse_assignments(args.set))
     if getattr(args, "demos", None):
         overrides["profile.demo_source"] = args.demos
+    if getattr(args, "device", None):
+        overrides["profile.device"] = args.device
     return overrides
 
 

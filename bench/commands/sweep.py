@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 
-from bench.commands.run import PROFILE_HELP
+from bench.commands.run import PROFILE_HELP, add_device_argument
 
 
 def add_parser(sub):
@@ -16,6 +16,7 @@ def add_parser(sub):
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default: the profile's seeds)")
     p.add_argument("--jobs", type=int, default=None,
                    help="runs at once (local and local Ray; default: the CPU cores; each gets cores/jobs threads)")
+    add_device_argument(p)
     p.add_argument("--results-dir", default="results")
     p.add_argument("--tasks", default=None, help="comma-separated subset of the grid's tasks")
     p.add_argument("--methods", default=None, help="comma-separated subset of the grid's methods")
@@ -61,6 +62,12 @@ def run(args) -> int:
         raise UserError(f"bad --jobs {args.jobs}", "give --jobs 1 or more (default: the CPU cores)")
     overrides = collect_overrides(args)
     overrides.update(logging_overrides(args.tensorboard, args.wandb, args.wandb_project, args.wandb_entity))
+    if args.launcher == "local" and not args.dry_run:  # runs start here: CUDA must be here (slurm/ray: on the nodes)
+        from bench.build import SECTIONS
+        from bench.config import split_sections
+        from bench.device import resolve_device
+
+        resolve_device(str(split_sections(dict(overrides), SECTIONS)["profile"].get("device", profile.device)))
     summary = sweep(
         args.tables, launcher=args.launcher, profile=profile.name, seeds=parse_seeds(args.seeds, profile.seeds),
         jobs=args.jobs, results_dir=args.results_dir, tasks=parse_list(args.tasks), methods=parse_list(args.methods),
