@@ -60,6 +60,23 @@ class TaskTagged:
     def __len__(self) -> int:
         return int(self.task.shape[0])
 
+    # Moved like a tensor (a batch goes to the policy's device as one piece).
+    @property
+    def device(self) -> torch.device:
+        return self.task.device
+
+    def to(self, device, non_blocking: bool = False) -> "TaskTagged":
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def is_pinned(self) -> bool:
+        return self.task.is_pinned() and (self.prepared is None or self.prepared.is_pinned())
+
+    def pin_memory(self) -> "TaskTagged":
+        return self._map(lambda t: t.pin_memory())
+
+    def _map(self, fn) -> "TaskTagged":
+        return TaskTagged(None if self.prepared is None else fn(self.prepared), fn(self.task))
+
 
 class MultiTaskCondition(Condition):
     """The members' conditions, one per task, in one module: each frame's context comes from its own task's

@@ -70,7 +70,9 @@ def test_task_prompts_stay_per_task_other_parts_are_shared_and_frames_route_to_t
     assert sum(p.numel() for p in mtc.parameters()) == 2 * 4 + 4 * 4 + 4  # shared weights counted once
     prepared = torch.randn(5, 4)
     tagged = TaskTagged(prepared, torch.tensor([1, 0, 1, 1, 0]))
-    out = mtc(tagged[torch.tensor([0, 1, 2, 3, 4])], 5)
+    moved = tagged[torch.tensor([0, 1, 2, 3, 4])].to("cpu")  # a batch moves to the policy's device as one piece
+    assert moved.device == torch.device("cpu") and len(moved) == 5
+    out = mtc(moved, 5)
     for i, k in enumerate([1, 0, 1, 1, 0]):
         torch.testing.assert_close(out[i, 0], conds[k](prepared[i:i + 1], 1)[0, 0])
     out.sum().backward()  # gradients reach both task prompts and the shared projection
