@@ -12,7 +12,7 @@ from typing import Any, Callable
 import torch
 
 from bench.config import override, split_sections
-from bench.device import resolve_device
+from bench.device import place, resolve_device
 from bench.errors import UserError
 from bench.methods import Method
 from bench.policy import Agent, BCPolicy
@@ -154,8 +154,8 @@ def build_encoder(cfg: RunConfig):
             if not any(p.requires_grad for p in cached.parameters()):
                 _FROZEN_ENCODERS.clear()  # one at a time: a sweep worker's next group usually needs another
                 _FROZEN_ENCODERS[key] = cached
-        return cached.to(cfg.profile.device)
-    return _build_encoder(cfg).to(cfg.profile.device)
+        return place(cached, cfg.profile.device)
+    return place(_build_encoder(cfg), cfg.profile.device)
 
 
 def _build_encoder(cfg: RunConfig):
@@ -191,7 +191,7 @@ def build_condition(cfg: RunConfig, encoder, frames: Callable[[], torch.Tensor],
     )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        return cfg.condition.build(inputs).to(cfg.profile.device)
+        return place(cfg.condition.build(inputs), cfg.profile.device)
 
 
 def build_agent(cfg: RunConfig, encoder, condition, feature_shape: tuple[int, ...], action_dim: int) -> Agent:
@@ -200,5 +200,5 @@ def build_agent(cfg: RunConfig, encoder, condition, feature_shape: tuple[int, ..
         torch.manual_seed(cfg.seed)
         policy = BCPolicy(tuple(feature_shape), p.history, p.history_fusion, cfg.task.proprio_dim, action_dim,
                           p.policy_hidden, p.policy_layers, p.compression_channels)
-    agent = Agent(encoder, condition, policy.to(p.device), precision=p.precision)
+    agent = Agent(encoder, condition, place(policy, p.device), precision=p.precision)
     return agent.compiled() if p.compile else agent

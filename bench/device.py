@@ -74,3 +74,15 @@ def module_device(module: torch.nn.Module | None) -> torch.device:
     """Where ``module``'s parameters (else buffers) live; the CPU for a module with neither."""
     t = next(itertools.chain(module.parameters(), module.buffers()), None) if module is not None else None
     return t.device if t is not None else torch.device("cpu")
+
+
+def place(module, device: str | torch.device):
+    """``module`` on ``device``, untouched when it is already there or holds meta tensors (parameter counts
+    build full-size models on the meta device, which have no data to move)."""
+    if module is None:
+        return None
+    tensors = itertools.chain(module.parameters(), module.buffers())
+    first = next(tensors, None)
+    if first is None or first.is_meta or first.device == torch.device(device):
+        return module
+    return module.to(device)

@@ -250,6 +250,7 @@ SMALL_WEIGHTS = {
     "dinov2-base": {"weights": "weights/dinov2-small", "resize": 64, "crop": 64},
     "dinov2-small": {"weights": "weights/dinov2-small", "resize": 64, "crop": 64},
     "siglip": {"weights": "weights/siglip-small"},
+    "theia": {"weights": "weights/theia-small"},
 }
 
 PROFILES["small"] = Profile(
