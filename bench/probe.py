@@ -120,7 +120,7 @@ def sd_rows(layers=("down_1", "down_2", "down_3", "mid"), timesteps=(0, 100, 200
 def backbone_rows() -> list[ProbeRow]:
     rows = []
     for enc, label in (("clip", "CLIP small"), ("vc1", "VC-1 small"), ("dinov2-base", "DINOv2 small"),
-                       ("siglip", "SigLIP small"), ("sd-vae", "SD-VAE small")):
+                       ("siglip", "SigLIP small"), ("sd-vae", "SD-VAE small"), ("theia", "Theia small")):
         rows.append(ProbeRow(label, enc, family=enc))
         rows.append(ProbeRow(f"{label}, random twin", enc, randomize=("*",), family=enc))
     return rows
@@ -267,4 +267,4 @@ def figure(summary: dict, pairs: list[tuple[str, str]], path) -> None:
 PAIRS = [("SD 1.5 small (d+m, t=0)", "SD 1.5 small, all random"),
          ("CLIP small", "CLIP small, random twin"), ("VC-1 small", "VC-1 small, random twin"),
          ("DINOv2 small", "DINOv2 small, random twin"), ("SigLIP small", "SigLIP small, random twin"),
-         ("SD-VAE small", "SD-VAE small, random twin")]
+         ("SD-VAE small", "SD-VAE small, random twin"), ("Theia small", "Theia small, random twin")]

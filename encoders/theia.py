@@ -24,11 +24,10 @@ from typing import ClassVar
 
 import torch
 
-from bench.errors import UserError
 from bench.registry import ENCODERS
 from encoders._common import (TINY_INPUT, IMAGENET_MEAN, IMAGENET_STD, load_state_dict_file, load_strict, pixels, locate_file, report_from,
-                              tokens_to_map, wants_random)
-from encoders.base import Encoder, EncoderConfig, freeze, seeded
+                              tokens_to_map)
+from encoders.base import Encoder, EncoderConfig
 
 DEFAULT_HUB_ID = "theaiinstitute/theia-base-patch16-224-cdiv"
 PREFIX = "backbone.model."
@@ -74,7 +73,6 @@ class TheiaEncoder(Encoder):
         super().__init__(config)
         self.model = model
         self._weights_id = weights_id
-        freeze(self)
 
     def prepare(self, frames: torch.Tensor) -> torch.Tensor:
         crop = int(self.model.config.image_size)
@@ -95,18 +93,22 @@ class TheiaConfig(EncoderConfig):
     def weights_report(self) -> dict:
         return report_from(self, self.locate, f"hub id {DEFAULT_HUB_ID} in the offline HF cache")
 
-    def build(self, model_size: str, seed: int = 0) -> TheiaEncoder:
-        if model_size not in ("tiny", "full"):
-            raise UserError(f"unknown model_size {model_size!r}", "use 'tiny' or 'full'")
-        if model_size == "tiny" or wants_random(self):
-            with seeded(seed):
-                model = build_vit(model_size)
-            return TheiaEncoder(self, model, f"{'tiny' if model_size == 'tiny' else 'random-full'}-seed{seed}")
+    # The build template's hooks (encoders/base.py: validate, seed, pick weights, wrap, freeze).
+    def build_tiny(self, seed: int):
+        return build_vit("tiny")
+
+    def build_random_full(self, seed: int):
+        return build_vit("full")
+
+    def load_full(self):
         path = self.locate()
         state = theia_state_dict(path)
-        model = build_vit("full", arch_from_state(state))
+        model = build_vit("full", arch_from_state(state))  # the shapes the checkpoint holds (theia-small too)
         load_strict(model, state, str(path), self.name)
-        return TheiaEncoder(self, model, str(path))
+        return model, str(path)
+
+    def wrap(self, model, weights_id: str) -> TheiaEncoder:
+        return TheiaEncoder(self, model, weights_id)
 
 
 ENCODERS.register(TheiaConfig(name="theia"))
