@@ -130,3 +130,15 @@ def test_table_b_multitask_column_renders_from_its_records():
         cell = table.cell(method, "libero-long-multitask")
         assert cell["n"] == len(mine) and math.isclose(cell["mean"], sum(mine) / len(mine))
     assert "Multi-task" in to_markdown(table)
+
+
+def test_bench_eval_refuses_a_multitask_record_before_any_work():
+    import subprocess
+    import sys
+
+    record = Path(__file__).resolve().parents[1] / "results/runs/tiny/libero/libero-long-multitask/scr/seed0.json"
+    assert record.exists(), "the committed Table B multi-task record"
+    out = subprocess.run([sys.executable, "-c", "import sys; from bench.cli import main; sys.exit(main())", "eval",
+                          "--run", str(record)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert "multi-task run" in out.stderr and "bench run --task libero-long-multitask" in out.stderr

@@ -87,12 +87,32 @@ def _retrain_if_missing(run: str, progress: bool) -> None:
               f"evaluating the retrained checkpoint {done.checkpoint}", file=sys.stderr)
 
 
+def _refuse_multitask(run: str) -> None:
+    """A multi-task record (Table B's shared policy) is evaluated per member task by its own run; this
+    command rebuilds one single-task agent, so it says so before any work."""
+    from bench.registry import TASKS
+    from bench.runkey import RunKey
+
+    try:
+        task = RunKey.from_record_path(run).task
+    except UserError:
+        return  # a checkpoint path, or a path the loader reports on
+    spec = TASKS.get(task) if task in TASKS else None
+    members = getattr(spec, "members", ())
+    if members:
+        raise UserError(f"{run!r} is a multi-task run ({task}: {', '.join(members)}); bench eval re-evaluates "
+                        "single-task runs only",
+                        f"rerun it with `bench run --task {task} --method METHOD --seeds K --force`, or evaluate "
+                        "a member task's own run")
+
+
 def run(args) -> int:
     from bench.evaluate import Evaluator, write_video
 
     for flag, value, least in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1), ("--video", args.video, 0)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    _refuse_multitask(args.run)
     if args.retrain:
         _retrain_if_missing(args.run, progress=not args.quiet)
     cfg, agent, ck, spec = load_saved_agent(args.run)
