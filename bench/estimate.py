@@ -42,10 +42,11 @@ def format_duration(seconds: float) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
 
 
-def _timings(folder: Path) -> tuple[list[float], set[str]]:
-    """``seconds_total`` of the ok records under ``<label>/<suite>/*/<method>/``, and their machines."""
+def _timings(suite_dir: Path, method: str) -> tuple[list[float], set[str]]:
+    """``seconds_total`` of the ok records of ``method`` on any task under ``<label>/<suite>/``, and their
+    machines."""
     seconds, machines = [], set()
-    for path in sorted(folder.parent.parent.glob(f"*/{folder.name}/seed*.json")):
+    for path in sorted(suite_dir.glob(f"*/{method}/seed*.json")):
         try:
             record = json.loads(path.read_text())
             if record.get("status") == "ok":
@@ -60,7 +61,7 @@ def _timings(folder: Path) -> tuple[list[float], set[str]]:
 
 def estimate(runs: Sequence) -> Estimate:
     """Price ``runs`` (sweep RunSpecs, or anything with ``run_key()``) from their siblings' records."""
-    prices: dict[Path, tuple[float | None, int, set[str]]] = {}
+    prices: dict[tuple[Path, str], float | None] = {}
     total, priced, unpriced, used, machines = 0.0, 0, 0, 0, set()
     for spec in runs:
         try:
@@ -68,13 +69,13 @@ def estimate(runs: Sequence) -> Estimate:
         except Exception:  # noqa: BLE001 - a run whose settings fail is reported by the plan, not priced
             unpriced += 1
             continue
-        group = folder.parent.parent / "*" / folder.name
+        group = (folder.parent.parent, folder.name)  # (<label>/<suite>, method): any task prices it
         if group not in prices:
-            seconds, found = _timings(folder)
-            prices[group] = (statistics.median(seconds) if seconds else None, len(seconds), found)
+            seconds, found = _timings(*group)
+            prices[group] = statistics.median(seconds) if seconds else None
             used += len(seconds)
             machines |= found
-        price = prices[group][0]
+        price = prices[group]
         if price is None:
             unpriced += 1
         else:

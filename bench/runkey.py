@@ -13,8 +13,6 @@ is finished with ``current_ok_record``:
 """
 from __future__ import annotations
 
-import dataclasses
-
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,22 +127,22 @@ def record_is_current(record: dict[str, Any], cfg) -> bool:
     if set(now) != set(then):
         return False
     if isinstance(now.get("profile"), dict) and isinstance(then.get("profile"), dict):
-        suite, used = cfg.task.suite, encoders_used(cfg)
+        suite, used = cfg.task.suite, encoders_used(now)
         now, then = ({**c, "profile": profile_view(c["profile"], suite, used)} for c in (now, then))
     sections = {"profile": cfg.profile, "encoder": cfg.encoder, "condition": cfg.condition, "method": cfg.method}
     return all(_same_settings(now[k], then[k], sections.get(k)) for k in now)
 
 
-def encoders_used(cfg) -> set[str]:
-    """Registered encoder names a run builds: its own, and any a condition names (ORCA's visual encoder)."""
+def encoders_used(config: dict[str, Any]) -> set[str]:
+    """Registered encoder names a run builds, from its config's dict form (``RunConfig.to_dict()`` or a
+    record's ``config``): its own, and any its condition or method names (ORCA's visual encoder)."""
     from bench.registry import ENCODERS
 
     names = set(ENCODERS.names())
-    used = {cfg.encoder.name}
-    for config in (cfg.condition, cfg.method):
-        for value in (dataclasses.asdict(config).values() if dataclasses.is_dataclass(config) else ()):
-            if isinstance(value, str) and value in names:
-                used.add(value)
+    used = {(config.get("encoder") or {}).get("name")} - {None}
+    for section in ("condition", "method"):
+        fields = config.get(section)
+        used |= {v for v in (fields.values() if isinstance(fields, dict) else ()) if isinstance(v, str) and v in names}
     return used
 
 

@@ -251,11 +251,12 @@ def _random_weights(record: dict[str, Any]) -> bool:
 def _pretrained_here(record: dict[str, Any]) -> bool:
     """Whether the run's encoder, or an encoder its profile set up for it (ORCA's DINOv2), loaded the small
     weights made by `bench pretrain` (paths under this repository's ``weights/``)."""
+    from bench.runkey import encoders_used
+
     config = record.get("config") or {}
-    encoder = config.get("encoder") or {}
-    used = {encoder.get("name")} | {v for v in (config.get("condition") or {}).values() if isinstance(v, str)}
     by_name = (config.get("profile") or {}).get("encoder_settings") or {}
-    settings = [encoder] + [v for k, v in by_name.items() if k in used and isinstance(v, dict)]
+    used = encoders_used(config)
+    settings = [config.get("encoder") or {}] + [v for k, v in by_name.items() if k in used and isinstance(v, dict)]
     return any(str((s or {}).get("weights") or "").replace("\\", "/").startswith("weights/") for s in settings)
 
 

@@ -196,4 +196,4 @@ def test_only_the_runs_own_suite_and_encoders_decide_staleness(oracle_record):
     orca = resolve_run("drawer-open", "orca", 0, "small")
     from bench.runkey import encoders_used
 
-    assert {"sd15", "dinov2-base"} <= encoders_used(orca), "ORCA's visual encoder's settings count"
+    assert {"sd15", "dinov2-base"} <= encoders_used(orca.to_dict()), "ORCA's visual encoder's settings count"
