@@ -44,10 +44,12 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -q tests -m "not slow"
 
-# Each table target runs only what is missing (existing records are skipped), then renders the table even
-# when some runs failed (failures are listed under it) and exits non-zero if any did.
+# Each table target first renders what the committed records hold, runs only what is missing (existing
+# records are skipped; the sweep prints its time estimate), then renders the table again even when some
+# runs failed (failures are listed under it) and exits non-zero if any did.
 TABLES := table1 table2 table3 table4 table5
 $(TABLES): setup
+	$(BENCH) table $@ --profile $(PROFILE) --format markdown
 	$(BENCH) sweep $@ --profile $(PROFILE) --jobs $(JOBS); rc=$$?; \
 	$(BENCH) table $@ --profile $(PROFILE) --format all --compare paper && exit $$rc
 
