@@ -11,9 +11,11 @@
     in ORCA's learnable-condition step (frozen weights: no weight gradients);
 * achieved = counted FLOPs / measured seconds, in fp32 and bf16 autocast, against the peak of the same
   dtype and thread count;
-* the bf16 forward + backward again with the U-Net in ``channels_last`` (oneDNN's preferred layout), and
-  with diffusers' classic attention processor (bmm + softmax) instead of the fused SDPA kernel;
-* where the time goes: torch.profiler self-time per op category for the bf16 forward + backward.
+* the bf16 forward + backward again with the U-Net in ``channels_last`` (oneDNN's preferred layout), with
+  diffusers' classic attention processor (bmm + softmax) instead of the fused SDPA kernel, with the frozen
+  U-Net's weights stored in bf16 (no autocast casts), and (``--compile``) under ``torch.compile``;
+* where the time goes: torch.profiler self-time per op category for the bf16 forward + backward, and for
+  the categories whose FLOPs the counter sees (conv, matmul, attention) the rate each achieves.
 
 Random full-size weights (speed does not depend on the values).
 """
@@ -58,12 +60,35 @@ def matmul_peak(n: int, threads: tuple[int, ...], seconds: float = 1.0) -> dict:
     return out
 
 
-def count_flops(fn) -> int:
+def cpu_attention_formulas() -> dict:
+    """FLOP formulas for the CPU's fused attention kernels, which torch's counter registers only for the
+    CUDA ones (without them the CPU count misses every attention FLOP: measured, SD's fwd + bwd at batch 16
+    read 1640 GFLOP).  Same formulas as the CUDA flash kernels' (4 b h s_q s_k d forward, 2.5x backward)."""
+    from torch.utils import flop_counter as fc
+
+    aten = torch.ops.aten
+
+    def forward(q, k, v, *_args, out_shape=None, **_kw):
+        return fc.sdpa_flop_count(q, k, v)
+
+    def backward(grad_out, q, k, v, *_args, out_shape=None, **_kw):
+        return fc.sdpa_backward_flop_count(grad_out, q, k, v)
+
+    return {aten._scaled_dot_product_flash_attention_for_cpu: forward,
+            aten._scaled_dot_product_flash_attention_for_cpu_backward: backward}
+
+
+def count_flops(fn, by_op: bool = False):
+    """Total FLOPs of one call of ``fn``; with ``by_op`` also {aten op name: FLOPs}."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping=cpu_attention_formulas()) as counter:
         fn()
-    return int(counter.get_total_flops())
+    total = int(counter.get_total_flops())
+    if not by_op:
+        return total
+    ops = {str(op).split(".", 1)[-1]: int(n) for op, n in counter.get_flop_counts().get("Global", {}).items()}
+    return total, ops
 
 
 CATEGORIES = (("conv", ("conv", "mkldnn_convolution", "_convolution", "convolution_backward")),
@@ -76,6 +101,12 @@ CATEGORIES = (("conv", ("conv", "mkldnn_convolution", "_convolution", "convoluti
                                "silu_backward", "gelu_backward", "sigmoid_backward")))
 
 
+def category(op_name: str) -> str:
+    name = op_name.lower().replace("aten::", "")
+    return next((c for c, keys in CATEGORIES if any(name == k or (len(k) > 3 and name.startswith(k))
+                                                    for k in keys)), "other")
+
+
 def where_time_goes(fn) -> dict:
     """Self CPU time per op category (ms) of one call of ``fn``."""
     from torch.profiler import ProfilerActivity, profile
@@ -84,10 +115,7 @@ def where_time_goes(fn) -> dict:
         fn()
     cats: dict[str, float] = defaultdict(float)
     for ev in prof.key_averages():
-        name = ev.key.lower().replace("aten::", "")
-        cat = next((c for c, keys in CATEGORIES if any(name == k or (len(k) > 3 and name.startswith(k))
-                                                       for k in keys)), "other")
-        cats[cat] += ev.self_cpu_time_total / 1000.0
+        cats[category(ev.key)] += ev.self_cpu_time_total / 1000.0
     total = sum(cats.values())
     top = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]
     return {"categories": {k: {"ms": round(v, 1), "share": round(v / total, 3)}
@@ -114,6 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--matmul-n", type=int, default=2048)
     ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the bf16 forward + backward under torch.compile (minutes of compilation)")
     ap.add_argument("--out", default="results/perf/flops.json")
     args = ap.parse_args(argv)
     say = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
@@ -178,17 +208,70 @@ def main(argv=None) -> int:
     enc.unet.set_attn_processor(AttnProcessor())
     with autocast("bf16"):
         s = best_seconds(fwd_bwd, args.repeats)
-    rate = result["paths"][name]["gflop"] / s  # FlopCounter counts the same attention FLOPs either way
+    rate = result["paths"][name]["gflop"] / s  # the same attention FLOPs, counted either way
     result["paths"][name]["bf16 classic attention"] = {
         "seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1), "gflops": round(rate, 1),
         "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3)}
     say(f"bf16 classic attention: {result['paths'][name]['bf16 classic attention']}")
     enc.unet.set_attn_processor(default)
+    row = result["paths"][name]
+
+    def variant(label, fn, precision="bf16"):
+        with autocast(precision):
+            s = best_seconds(fn, args.repeats)
+        rate = row["gflop"] / s
+        row[label] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1),
+                      "gflops": round(rate, 1), "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3),
+                      "speedup_over_bf16_autocast": round(row["bf16"]["seconds"] / s, 3)}
+        say(f"{label}: {row[label]}")
+
     if not args.no_profile:
+        _, by_op = count_flops(fwd_bwd, by_op=True)
         with autocast("bf16"):
             fwd_bwd()
-            result["bf16_forward_backward_time_by_op"] = where_time_goes(fwd_bwd)
-        say(f"bf16 fwd+bwd by op: {result['bf16_forward_backward_time_by_op']}")
+            result["bf16_forward_backward_time_by_op"] = where = where_time_goes(fwd_bwd)
+        flops_by_cat: dict[str, int] = defaultdict(int)
+        for op, n in by_op.items():
+            flops_by_cat[category(op)] += n
+        # The rate each FLOP-bearing category reaches (counted FLOPs / its profiled self time): what holds
+        # the whole back.  Profiling adds overhead, so these rates are a little under the unprofiled ones.
+        where["achieved_by_category"] = {
+            c: {"gflop": round(n / 1e9, 1), "gflops": round(n / 1e9 / (where["categories"][c]["ms"] / 1e3), 1),
+                "of_peak": round(n / 1e9 / (where["categories"][c]["ms"] / 1e3) / peak[f"bfloat16 x{nt}"], 3)}
+            for c, n in sorted(flops_by_cat.items(), key=lambda x: -x[1]) if where["categories"].get(c, {}).get("ms")}
+        say(f"bf16 fwd+bwd by op: {where}")
+    if args.compile:
+        # Inductor fuses the elementwise ops and casts around the kernels; the hooks that read the blocks
+        # trace with it.  Compilation time is recorded: it is paid once per process.
+        from encoders.sd15 import merge_block_maps
+
+        layers = tuple(enc.layers)
+        compiled = torch.compile(lambda z_t, ctx: merge_block_maps(enc._unet_blocks(z_t, ctx, layers)))
+        z_t = enc.noisy_latents(zb)
+
+        def fwd_bwd_compiled():
+            ctx = null.expand(args.batch, -1, -1).clone().requires_grad_(True)
+            compiled(z_t, ctx).float().pow(2).mean().backward()
+            return ctx.grad
+
+        t0 = time.time()
+        with autocast("bf16"):
+            fwd_bwd_compiled()
+        row["torch.compile seconds"] = round(time.time() - t0, 1)
+        variant("bf16 torch.compile", fwd_bwd_compiled)
+    # Last, as it converts the model: the frozen U-Net's weights in bf16, no autocast (no per-call casts).
+    from encoders.sd15 import merge_block_maps
+
+    enc.unet.to(torch.bfloat16)
+    layers = tuple(enc.layers)
+    z_t16 = enc.noisy_latents(zb).to(torch.bfloat16)
+
+    def fwd_bwd_bf16_weights():
+        ctx = null.to(torch.bfloat16).expand(args.batch, -1, -1).clone().requires_grad_(True)
+        merge_block_maps(enc._unet_blocks(z_t16, ctx, layers)).float().pow(2).mean().backward()
+        return ctx.grad
+
+    variant("bf16 weights, no autocast", fwd_bwd_bf16_weights, precision="fp32")
     result["seconds"] = round(time.time() - t_start, 1)
     write_json(args.out, result)  # atomic: a killed benchmark never leaves half a result
     say(f"wrote {args.out} ({result['seconds']} s)")
