@@ -22,7 +22,9 @@ over prototypes with a centred, sharpened teacher.  SigLIP 2's LocCa captioning 
 captions here are short templates.  ``dense_from=1.0`` is SigLIP 1.  Measured (bench probe --rows siglip
 --seeds 0; the twin 0.389): the dense losses from 80% of training 0.375 (6/12 tasks over the twin), from 50%
 0.383 (6/12, shipped), from the start 0.364 (3/12).  Better than SigLIP 1's 0.359 but still under the twin,
-most on walker-walk and reacher: at 500 steps the sigmoid loss still costs the joint angles.
+most on walker-walk and reacher: at 500 steps the sigmoid loss still costs the joint angles.  Neither more
+dense weight nor more steps closes it: masked_weight 1.0, 0.374 (5/12); 1000 steps, 0.366 (4/12).  The longer
+the sigmoid loss trains, the less of the state the tokens keep.
 """
 from __future__ import annotations
 
