@@ -240,12 +240,15 @@ def main(argv=None) -> int:
                 "of_peak": round(n / 1e9 / (where["categories"][c]["ms"] / 1e3) / peak[f"bfloat16 x{nt}"], 3)}
             for c, n in sorted(flops_by_cat.items(), key=lambda x: -x[1]) if where["categories"].get(c, {}).get("ms")}
         say(f"bf16 fwd+bwd by op: {where}")
+    from encoders.sd15 import merge_block_maps
+
+    layers = tuple(enc.layers)
     if args.compile:
         # Inductor fuses the elementwise ops and casts around the kernels; the hooks that read the blocks
-        # trace with it.  Compilation time is recorded: it is paid once per process.
-        from encoders.sd15 import merge_block_maps
+        # trace with it.  Compilation time is recorded cold (a fresh inductor cache): a process pays it once.
+        import tempfile
 
-        layers = tuple(enc.layers)
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="flops-inductor-")
         compiled = torch.compile(lambda z_t, ctx: merge_block_maps(enc._unet_blocks(z_t, ctx, layers)))
         z_t = enc.noisy_latents(zb)
 
@@ -260,10 +263,7 @@ def main(argv=None) -> int:
         row["torch.compile seconds"] = round(time.time() - t0, 1)
         variant("bf16 torch.compile", fwd_bwd_compiled)
     # Last, as it converts the model: the frozen U-Net's weights in bf16, no autocast (no per-call casts).
-    from encoders.sd15 import merge_block_maps
-
     enc.unet.to(torch.bfloat16)
-    layers = tuple(enc.layers)
     z_t16 = enc.noisy_latents(zb).to(torch.bfloat16)
 
     def fwd_bwd_bf16_weights():
