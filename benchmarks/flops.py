@@ -169,16 +169,22 @@ def main(argv=None) -> int:
         with torch.no_grad():
             return enc.features(enc.encode_pixels(frames), null.expand(args.infer_batch, -1, -1))
 
-    def fwd_bwd():
-        ctx = null.expand(args.batch, -1, -1).clone().requires_grad_(True)
-        enc.features(zb, ctx).float().pow(2).mean().backward()
-        return ctx.grad
+    def fwd_bwd_of(features, latents, dtype=torch.float32):
+        """The U-Net forward + backward at ``--batch``: the gradient flows to the context, as in ORCA's
+        learnable-condition step (frozen weights: no weight gradients)."""
+        def fwd_bwd():
+            ctx = null.to(dtype).expand(args.batch, -1, -1).clone().requires_grad_(True)
+            features(latents, ctx).float().pow(2).mean().backward()
+            return ctx.grad
 
-    paths = {"sd feature extraction (vae + unet down+mid)": (extract, args.infer_batch),
-             f"unet down+mid forward+backward (batch {args.batch})": (fwd_bwd, args.batch)}
-    result["paths"] = {}
-    for name, (fn, batch) in paths.items():
-        flops = count_flops(fn)
+        return fwd_bwd
+
+    fwd_bwd = fwd_bwd_of(enc.features, zb)
+    name = f"unet down+mid forward+backward (batch {args.batch})"
+    paths = {"sd feature extraction (vae + unet down+mid)": (extract, args.infer_batch), name: (fwd_bwd, args.batch)}
+    result["paths"], flops_by_op = {}, {}
+    for path, (fn, batch) in paths.items():
+        flops, flops_by_op[path] = count_flops(fn, by_op=True)
         row = {"batch": batch, "gflop": round(flops / 1e9, 1), "gflop_per_frame": round(flops / 1e9 / batch, 2)}
         for p, dt in (("fp32", "float32"), ("bf16", "bfloat16")):
             with autocast(p):
@@ -186,77 +192,64 @@ def main(argv=None) -> int:
             rate = flops / s / 1e9
             row[p] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / batch, 1), "gflops": round(rate, 1),
                       "of_peak": round(rate / peak[f"{dt} x{nt}"], 3)}
-        result["paths"][name] = row
-        say(f"{name}: {row}")
-    # Memory layout: oneDNN's bf16 convolutions prefer NHWC; the U-Net in channels_last, same FLOPs.
-    name = f"unet down+mid forward+backward (batch {args.batch})"
-    enc.unet.to(memory_format=torch.channels_last)
-    zb = zb.contiguous(memory_format=torch.channels_last)
-    with autocast("bf16"):
-        s = best_seconds(fwd_bwd, args.repeats)
-    rate = result["paths"][name]["gflop"] / s
-    result["paths"][name]["bf16 channels_last"] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1),
-                                                   "gflops": round(rate, 1), "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3)}
-    say(f"bf16 channels_last: {result['paths'][name]['bf16 channels_last']}")
-    enc.unet.to(memory_format=torch.contiguous_format)
-    zb = zb.contiguous()
-    # Attention: diffusers' default SDPA processor (a fused flash kernel on the CPU) vs the classic one
-    # (baddbmm + softmax + bmm), whose backward is plain matmuls.
-    from diffusers.models.attention_processor import AttnProcessor
-
-    default = enc.unet.attn_processors
-    enc.unet.set_attn_processor(AttnProcessor())
-    with autocast("bf16"):
-        s = best_seconds(fwd_bwd, args.repeats)
-    rate = result["paths"][name]["gflop"] / s  # the same attention FLOPs, counted either way
-    result["paths"][name]["bf16 classic attention"] = {
-        "seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1), "gflops": round(rate, 1),
-        "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3)}
-    say(f"bf16 classic attention: {result['paths'][name]['bf16 classic attention']}")
-    enc.unet.set_attn_processor(default)
-    row = result["paths"][name]
+        result["paths"][path] = row
+        say(f"{path}: {row}")
+    row, bf16_peak = result["paths"][name], peak[f"bfloat16 x{nt}"]
 
     def variant(label, fn, precision="bf16"):
+        """Times ``fn`` (the same FLOPs as the bf16 forward + backward) into ``row[label]``."""
         with autocast(precision):
             s = best_seconds(fn, args.repeats)
         rate = row["gflop"] / s
         row[label] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1),
-                      "gflops": round(rate, 1), "of_peak": round(rate / peak[f"bfloat16 x{nt}"], 3),
+                      "gflops": round(rate, 1), "of_peak": round(rate / bf16_peak, 3),
                       "speedup_over_bf16_autocast": round(row["bf16"]["seconds"] / s, 3)}
         say(f"{label}: {row[label]}")
 
+    # Memory layout: oneDNN's bf16 convolutions prefer NHWC; the U-Net in channels_last, same FLOPs.
+    enc.unet.to(memory_format=torch.channels_last)
+    variant("bf16 channels_last", fwd_bwd_of(enc.features, zb.contiguous(memory_format=torch.channels_last)))
+    enc.unet.to(memory_format=torch.contiguous_format)
+    # Attention: diffusers' default SDPA processor (a fused flash kernel on the CPU) vs the classic one
+    # (baddbmm + softmax + bmm), whose backward is plain matmuls; the same attention FLOPs, counted either way.
+    from diffusers.models.attention_processor import AttnProcessor
+
+    default = enc.unet.attn_processors
+    enc.unet.set_attn_processor(AttnProcessor())
+    variant("bf16 classic attention", fwd_bwd)
+    enc.unet.set_attn_processor(default)
+
     if not args.no_profile:
-        _, by_op = count_flops(fwd_bwd, by_op=True)
         with autocast("bf16"):
             fwd_bwd()
             result["bf16_forward_backward_time_by_op"] = where = where_time_goes(fwd_bwd)
         flops_by_cat: dict[str, int] = defaultdict(int)
-        for op, n in by_op.items():
+        for op, n in flops_by_op[name].items():
             flops_by_cat[category(op)] += n
         # The rate each FLOP-bearing category reaches (counted FLOPs / its profiled self time): what holds
         # the whole back.  Profiling adds overhead, so these rates are a little under the unprofiled ones.
-        where["achieved_by_category"] = {
-            c: {"gflop": round(n / 1e9, 1), "gflops": round(n / 1e9 / (where["categories"][c]["ms"] / 1e3), 1),
-                "of_peak": round(n / 1e9 / (where["categories"][c]["ms"] / 1e3) / peak[f"bfloat16 x{nt}"], 3)}
-            for c, n in sorted(flops_by_cat.items(), key=lambda x: -x[1]) if where["categories"].get(c, {}).get("ms")}
+        achieved = {}
+        for c, n in sorted(flops_by_cat.items(), key=lambda x: -x[1]):
+            ms = where["categories"].get(c, {}).get("ms")
+            if ms:
+                rate = n / 1e9 / (ms / 1e3)
+                achieved[c] = {"gflop": round(n / 1e9, 1), "gflops": round(rate, 1), "of_peak": round(rate / bf16_peak, 3)}
+        where["achieved_by_category"] = achieved
         say(f"bf16 fwd+bwd by op: {where}")
     from encoders.sd15 import merge_block_maps
 
     layers = tuple(enc.layers)
+
+    def unet_features(z_t, ctx):  # enc.features from already noised latents, without its trace cache
+        return merge_block_maps(enc._unet_blocks(z_t, ctx, layers))
+
     if args.compile:
         # Inductor fuses the elementwise ops and casts around the kernels; the hooks that read the blocks
         # trace with it.  Compilation time is recorded cold (a fresh inductor cache): a process pays it once.
         import tempfile
 
         os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="flops-inductor-")
-        compiled = torch.compile(lambda z_t, ctx: merge_block_maps(enc._unet_blocks(z_t, ctx, layers)))
-        z_t = enc.noisy_latents(zb)
-
-        def fwd_bwd_compiled():
-            ctx = null.expand(args.batch, -1, -1).clone().requires_grad_(True)
-            compiled(z_t, ctx).float().pow(2).mean().backward()
-            return ctx.grad
-
+        fwd_bwd_compiled = fwd_bwd_of(torch.compile(unet_features), enc.noisy_latents(zb))
         t0 = time.time()
         with autocast("bf16"):
             fwd_bwd_compiled()
@@ -264,14 +257,8 @@ def main(argv=None) -> int:
         variant("bf16 torch.compile", fwd_bwd_compiled)
     # Last, as it converts the model: the frozen U-Net's weights in bf16, no autocast (no per-call casts).
     enc.unet.to(torch.bfloat16)
-    z_t16 = enc.noisy_latents(zb).to(torch.bfloat16)
-
-    def fwd_bwd_bf16_weights():
-        ctx = null.to(torch.bfloat16).expand(args.batch, -1, -1).clone().requires_grad_(True)
-        merge_block_maps(enc._unet_blocks(z_t16, ctx, layers)).float().pow(2).mean().backward()
-        return ctx.grad
-
-    variant("bf16 weights, no autocast", fwd_bwd_bf16_weights, precision="fp32")
+    variant("bf16 weights, no autocast",
+            fwd_bwd_of(unet_features, enc.noisy_latents(zb).to(torch.bfloat16), torch.bfloat16), precision="fp32")
     result["seconds"] = round(time.time() - t_start, 1)
     write_json(args.out, result)  # atomic: a killed benchmark never leaves half a result
     say(f"wrote {args.out} ({result['seconds']} s)")
