@@ -24,7 +24,8 @@ captions here are short templates.  ``dense_from=1.0`` is SigLIP 1.  Measured (b
 0.383 (6/12, shipped), from the start 0.364 (3/12).  Better than SigLIP 1's 0.359 but still under the twin,
 most on walker-walk and reacher: at 500 steps the sigmoid loss still costs the joint angles.  Neither more
 dense weight nor more steps closes it: masked_weight 1.0, 0.374 (5/12); 1000 steps, 0.366 (4/12).  The longer
-the sigmoid loss trains, the less of the state the tokens keep.
+the sigmoid loss trains, the less of the state the tokens keep.  Nor does SigLIP's own labelling (only a
+frame's own caption positive, same-text pairs negatives): 0.382 vs the twin's 0.394 over seeds 0 and 1, 3/12.
 """
 from __future__ import annotations
 

@@ -9,6 +9,11 @@ per channel (mean and std measured on ``STATS_FRAMES`` training frames before tr
 over teachers, (1 - cosine similarity) + smooth-L1 between translated and normalised teacher tokens.
 Shipped: ``model.safetensors`` in the key layout of Theia's checkpoints (``backbone.model.*`` the ViT,
 ``translator.translators.<teacher>.*`` the heads, which the ``theia`` encoder drops).
+
+Probe (results/probe/theia): 0.396 vs its random twin's 0.402, 6/12 tasks; its teachers' own gains over their
+twins are small, so there is little to inherit.  Tried and not shipped: sd15-small, the best probed
+representation (0.442), as a fourth teacher (its null-condition d+m map, 4x4 at 64 px), 300 steps: 0.388 vs
+0.405 (twin seeds 0, 1), 6/12, reacher 0.069 (the student's tokens follow SD's coarse map and lose the arm).
 """
 from __future__ import annotations
 
