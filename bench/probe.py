@@ -228,6 +228,19 @@ def wins(summary: dict, trained: str, twin: str) -> tuple[int, int]:
     return sum(a[t] > b[t] for t in common), len(common)
 
 
+def seed_spread(results: list[dict], row: str) -> str:
+    """" (its seeds' mean R^2: a to b)" for a row probed under several twin seeds, else "": how far apart two
+    random initialisations of one architecture land, the noise floor of a pretrained-vs-twin difference."""
+    per_seed: dict[int, list[float]] = {}
+    for r in results:
+        if r["row"] == row:
+            per_seed.setdefault(r["seed"], []).append(r["r2"])
+    if len(per_seed) < 2:
+        return ""
+    means = sorted(float(np.mean(v)) for v in per_seed.values())
+    return f" (its {len(means)} seeds' mean R^2: {means[0]:.3f} to {means[-1]:.3f})"
+
+
 def markdown(summary: dict, tasks: list[str], caption: str) -> str:
     short = {t: t.replace("button-press-topdown", "button").replace("-easy", "").replace("walker-", "w-") for t in tasks}
     head = "| representation | " + " | ".join(short[t] for t in tasks) + " | mean |"

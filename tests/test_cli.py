@@ -23,6 +23,7 @@ def bench(*args, cwd=None):
     (["expert", "train", "--task", "walker-stand"], "give the task SAC settings first"),
     (["expert", "train", "--task", "hammer"], "have no RL expert"),
     (["nonsense"], "invalid choice"),
+    (["probe", "--rows", "siglp"], "unknown --rows 'siglp'"),
 ])
 def test_bad_input_is_one_clear_line(args, expect):
     out = bench(*args)

@@ -389,3 +389,12 @@ def test_checkpoint_of_other_settings_is_set_aside(tmp_path, monkeypatch, capsys
     assert "from other settings" in capsys.readouterr().err
     assert list((second.workdir()).glob("checkpoint.corrupt-*.pt"))
     assert log[0]["step"] <= 5  # trained from step 0, not resumed at step 4
+
+
+def test_seed_spread_names_the_twin_seeds_range():
+    from bench.probe import seed_spread
+
+    results = [{"row": "twin", "seed": s, "task": t, "r2": v}
+               for s, vals in ((0, (0.2, 0.4)), (1, (0.5, 0.5))) for t, v in zip("ab", vals)]
+    assert seed_spread(results, "twin") == " (its 2 seeds' mean R^2: 0.300 to 0.500)"
+    assert seed_spread(results[:2], "twin") == ""  # one seed: no spread to show

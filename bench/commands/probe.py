@@ -45,8 +45,9 @@ def run(args) -> int:
         raise UserError(f"bad --seeds {args.seeds!r}", "give comma-separated integers, e.g. 0,1") from None
     rows = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
             "sd": probe.sd_rows()}.get(args.rows) or [r for r in probe.backbone_rows() if r.encoder == args.rows]
-    if rows is None:
-        raise UserError(f"unknown --rows {args.rows!r}", "use all, backbones or sd")
+    if not rows:
+        names = ", ".join(sorted({r.encoder for r in probe.backbone_rows()}))
+        raise UserError(f"unknown --rows {args.rows!r}", f"use all, backbones, sd or an encoder name ({names})")
     from bench.build import profile_encoder
 
     for row in rows:  # missing weights fail before any work
@@ -68,7 +69,7 @@ def run(args) -> int:
     for a, b in probe.PAIRS + [("SD 1.5 small (d+m, t=0)", "SD 1.5 small, random U-Net (trained VAE)")]:
         if a in summary and b in summary:
             k, n = probe.wins(summary, a, b)
-            win_lines.append(f"- {a} beats {b} on {k} of {n} tasks")
+            win_lines.append(f"- {a} beats {b} on {k} of {n} tasks{probe.seed_spread(results, b)}")
     caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
                f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
