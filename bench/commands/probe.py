@@ -10,8 +10,8 @@ def add_parser(sub):
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--profile", default="small", help="profile whose encoder weights are probed (default small)")
     p.add_argument("--task", action="append", default=None, help="tasks (repeatable; default all twelve)")
-    p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep) | an encoder name "
-                   "(its pretrained and random rows)")
+    p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep) | encoder names "
+                   "(their pretrained and random rows), comma-separated")
     p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
     p.add_argument("--out", default=None, help="output folder (default results/probe)")
     return p
@@ -43,11 +43,16 @@ def run(args) -> int:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:
         raise UserError(f"bad --seeds {args.seeds!r}", "give comma-separated integers, e.g. 0,1") from None
-    rows = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
-            "sd": probe.sd_rows()}.get(args.rows) or [r for r in probe.backbone_rows() if r.encoder == args.rows]
-    if not rows:
-        names = ", ".join(sorted({r.encoder for r in probe.backbone_rows()}))
-        raise UserError(f"unknown --rows {args.rows!r}", f"use all, backbones, sd or an encoder name ({names})")
+    groups = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
+              "sd": probe.sd_rows()}
+    rows = []
+    for item in args.rows.split(","):
+        picked = groups.get(item) or [r for r in probe.backbone_rows() if r.encoder == item]
+        if not picked:
+            names = ", ".join(sorted({r.encoder for r in probe.backbone_rows()}))
+            raise UserError(f"unknown --rows {item!r}", f"use all, backbones, sd or encoder names ({names}), "
+                            "comma-separated")
+        rows += [r for r in picked if r not in rows]
     from bench.build import profile_encoder
 
     for row in rows:  # missing weights fail before any work
