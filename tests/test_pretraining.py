@@ -398,3 +398,13 @@ def test_seed_spread_names_the_twin_seeds_range():
                for s, vals in ((0, (0.2, 0.4)), (1, (0.5, 0.5))) for t, v in zip("ab", vals)]
     assert seed_spread(results, "twin") == " (its 2 seeds' mean R^2: 0.300 to 0.500)"
     assert seed_spread(results[:2], "twin") == ""  # one seed: no spread to show
+
+
+def test_probing_a_subset_never_overwrites_the_full_table():
+    from bench.commands.probe import output_folder
+
+    full = REPO_ROOT / "results" / "probe"
+    assert output_folder("all", None) == full
+    assert output_folder("theia", None) == full / "theia"
+    assert output_folder("clip,siglip", None) == full / "clip+siglip"
+    assert str(output_folder("clip", "/tmp/x")) == "/tmp/x"

@@ -1,6 +1,7 @@
 """bench probe: linear probes of frozen features to the simulator state, pretrained vs random twins.
 
-Writes results/probe/probe.{csv,md,json,png}.  See bench/probe.py for the protocol.
+Writes results/probe/probe.{csv,md,json,png} (a subset of ``--rows``: results/probe/<rows>/).  See
+bench/probe.py for the protocol.
 """
 from __future__ import annotations
 
@@ -13,8 +14,19 @@ def add_parser(sub):
     p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep) | encoder names "
                    "(their pretrained and random rows), comma-separated")
     p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
-    p.add_argument("--out", default=None, help="output folder (default results/probe)")
+    p.add_argument("--out", default=None, help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
     return p
+
+
+def output_folder(rows: str, out: str | None):
+    """``--out``, else results/probe for every row and results/probe/<rows> for a subset, so that probing a
+    few rows never overwrites the full committed table."""
+    from pathlib import Path
+
+    from bench.provenance import REPO_ROOT
+
+    default = REPO_ROOT / "results" / "probe"
+    return Path(out) if out else default if rows == "all" else default / rows.replace(",", "+")
 
 
 def run(args) -> int:
@@ -28,7 +40,7 @@ def run(args) -> int:
     from bench.errors import UserError
     from bench.io import write_json, write_text
     from bench.profiles import get_profile
-    from bench.provenance import REPO_ROOT, git_commit, machine, package_versions
+    from bench.provenance import git_commit, machine, package_versions
     from bench.registry import TASKS
     from pretraining.corpus import TASK_NAMES
 
@@ -62,7 +74,7 @@ def run(args) -> int:
                             "run `bench pretrain all` (or git checkout -- weights/)")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True))
-    out = Path(args.out) if args.out else REPO_ROOT / "results" / "probe"
+    out = output_folder(args.rows, args.out)
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "r2", "val_r2", "alpha"])
