@@ -14,7 +14,8 @@ def add_parser(sub):
     p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep) | encoder names "
                    "(their pretrained and random rows), comma-separated")
     p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
-    p.add_argument("--out", default=None, help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
     return p
 
 
