@@ -43,6 +43,13 @@ def best_seconds(fn, repeats: int, warmup: int = 1) -> float:
     return time_call(fn, "cpu", warmup, repeats)[1]
 
 
+def timing(seconds: float, gflop: float, batch: int, peak_gflops: float) -> dict:
+    """One timed row: seconds, per frame, achieved GFLOP/s and its fraction of the peak."""
+    rate = gflop / seconds
+    return {"seconds": round(seconds, 3), "ms_per_frame": round(1000 * seconds / batch, 1), "gflops": round(rate, 1),
+            "of_peak": round(rate / peak_gflops, 3)}
+
+
 def matmul_peak(n: int, threads: tuple[int, ...], seconds: float = 1.0) -> dict:
     """GFLOP/s of an n x n x n matmul per (dtype, threads): best of calls spread over ~``seconds``."""
     out = {}
@@ -189,9 +196,7 @@ def main(argv=None) -> int:
         for p, dt in (("fp32", "float32"), ("bf16", "bfloat16")):
             with autocast(p):
                 s = best_seconds(fn, args.repeats)
-            rate = flops / s / 1e9
-            row[p] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / batch, 1), "gflops": round(rate, 1),
-                      "of_peak": round(rate / peak[f"{dt} x{nt}"], 3)}
+            row[p] = timing(s, flops / 1e9, batch, peak[f"{dt} x{nt}"])
         result["paths"][path] = row
         say(f"{path}: {row}")
     row, bf16_peak = result["paths"][name], peak[f"bfloat16 x{nt}"]
@@ -200,9 +205,7 @@ def main(argv=None) -> int:
         """Times ``fn`` (the same FLOPs as the bf16 forward + backward) into ``row[label]``."""
         with autocast(precision):
             s = best_seconds(fn, args.repeats)
-        rate = row["gflop"] / s
-        row[label] = {"seconds": round(s, 3), "ms_per_frame": round(1000 * s / args.batch, 1),
-                      "gflops": round(rate, 1), "of_peak": round(rate / bf16_peak, 3),
+        row[label] = {**timing(s, row["gflop"], args.batch, bf16_peak),
                       "speedup_over_bf16_autocast": round(row["bf16"]["seconds"] / s, 3)}
         say(f"{label}: {row[label]}")
 
