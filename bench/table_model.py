@@ -261,10 +261,13 @@ def _pretrained_here(record: dict[str, Any]) -> bool:
 
 
 def _ran_backbone(record: dict[str, Any]) -> tuple[str, str] | None:
+    """(backbone, arch) of the published model the run's encoder built; None when it loaded weights made here,
+    whose architecture is the weights folder's own (the caption names them), not the config's ``arch``."""
     backbone = (record.get("method_spec") or {}).get("backbone")
-    if not backbone:
+    encoder = (record.get("config") or {}).get("encoder") or {}
+    if not backbone or str(encoder.get("weights") or "").replace("\\", "/").startswith("weights/"):
         return None
-    arch = ((record.get("config") or {}).get("encoder") or {}).get("arch") or ""
+    arch = encoder.get("arch") or ""
     return str(backbone), str(arch)
 
 

@@ -137,6 +137,12 @@ def test_backbone_column_footnotes_what_ran(tmp_path):
     assert ("- \u00b9 CLIP: the paper prints ViT-L/16; the runs used ViT-L/14 (encoder clip, arch ViT-L-14). "
             "The paper's label is kept for comparability. (At model size tiny: a small config") in md
     assert "ViT-L/16$^{1}$" in table_render.to_latex(t)
+    # Weights pretrained here: what ran is the weights folder's small model, not the config's ViT-L-14.
+    small = {**CLIP_RAN, "config": {"encoder": {"name": "clip", "arch": "ViT-L-14", "weights": "weights/clip-small"},
+                                    "profile": {"model_size": "full"}}}
+    put(tmp_path, "pen", "clip", 0, [40] * 5, profile="small", **small)
+    md = table_render.to_markdown(table_model.build_table(GRIDS.get("table2"), tmp_path, "small", n_boot=10))
+    assert "the runs used" not in md and "\u00b9" not in md and "small models pretrained here" in md
 
 
 def _sized(size: str, weights: str = "") -> dict:
