@@ -26,6 +26,10 @@ most on walker-walk and reacher: at 500 steps the sigmoid loss still costs the j
 dense weight nor more steps closes it: masked_weight 1.0, 0.374 (5/12); 1000 steps, 0.366 (4/12).  The longer
 the sigmoid loss trains, the less of the state the tokens keep.  Nor does SigLIP's own labelling (only a
 frame's own caption positive, same-text pairs negatives): 0.382 vs the twin's 0.394 over seeds 0 and 1, 3/12.
+Nor SigLIP 2's LocCa decoder (captioning only: a 2-layer causal decoder reading the patch tokens by
+cross-attention predicts each frame's "<task>: <state phrase>", weight 1, from the start; its loss falls to
+0.09, so the tokens do carry the phrases): 0.378 vs the twin's 0.389 (seed 0), 5/12; reacher rises to 0.295
+and walker-walk falls to 0.100: the coarse phrases are learnt in place of the joint angles.
 """
 from __future__ import annotations
 
