@@ -257,7 +257,12 @@ def _pretrained_here(record: dict[str, Any]) -> bool:
     by_name = (config.get("profile") or {}).get("encoder_settings") or {}
     used = encoders_used(config)
     settings = [config.get("encoder") or {}] + [v for k, v in by_name.items() if k in used and isinstance(v, dict)]
-    return any(str((s or {}).get("weights") or "").replace("\\", "/").startswith("weights/") for s in settings)
+    return any(_made_here(s or {}) for s in settings)
+
+
+def _made_here(encoder_settings: dict[str, Any]) -> bool:
+    """Whether an encoder's settings load weights from this repository's ``weights/`` (`bench pretrain`)."""
+    return str(encoder_settings.get("weights") or "").replace("\\", "/").startswith("weights/")
 
 
 def _ran_backbone(record: dict[str, Any]) -> tuple[str, str] | None:
@@ -265,7 +270,7 @@ def _ran_backbone(record: dict[str, Any]) -> tuple[str, str] | None:
     whose architecture is the weights folder's own (the caption names them), not the config's ``arch``."""
     backbone = (record.get("method_spec") or {}).get("backbone")
     encoder = (record.get("config") or {}).get("encoder") or {}
-    if not backbone or str(encoder.get("weights") or "").replace("\\", "/").startswith("weights/"):
+    if not backbone or _made_here(encoder):
         return None
     arch = encoder.get("arch") or ""
     return str(backbone), str(arch)
