@@ -257,7 +257,7 @@ def _pretrained_here(record: dict[str, Any]) -> bool:
     by_name = (config.get("profile") or {}).get("encoder_settings") or {}
     used = encoders_used(config)
     settings = [config.get("encoder") or {}] + [v for k, v in by_name.items() if k in used and isinstance(v, dict)]
-    return any(_made_here(s or {}) for s in settings)
+    return any(_made_here(s) for s in settings)
 
 
 def _made_here(encoder_settings: dict[str, Any]) -> bool:
