@@ -99,6 +99,25 @@ def test_scr_tiny_pixels_end_to_end(tmp_path):
     assert again["timings"]["feature_cache_hits"] == 1, "features are reused across seeds"
 
 
+def test_video_of_the_last_evaluation_is_a_playable_mp4(tmp_path):
+    """``--video 1``: the last evaluation's first episode, one frame a step, written as .mp4 through the atomic
+    writer (whose temporary keeps the extension imageio's FFMPEG writer needs)."""
+    import imageio.v2 as imageio
+
+    small = {**SMALL, "profile.epochs": 2, "profile.eval_episodes": {"metaworld": 1}}
+    rec = run_one("drawer-open", "state-oracle", 0, "tiny", small, tmp_path, video_episodes=1)
+    assert rec["status"] == "ok", rec.get("error")
+    (video,) = rec["videos"]
+    reader = imageio.get_reader(video)
+    try:
+        frames = sum(1 for _ in reader)
+    finally:
+        reader.close()
+    cfg = resolve_run("drawer-open", "state-oracle", 0, "tiny", small)
+    assert frames == cfg.profile.eval_horizon_for(cfg.task)
+    assert not [p for p in tmp_path.rglob(".*") if ".tmp" in p.name], "no temporaries left"
+
+
 def test_saved_run_reevaluates_to_the_same_episodes(oracle_record):
     from bench.commands.eval import load_saved_agent
     from bench.evaluate import Evaluator

@@ -392,7 +392,7 @@ def test_cli_writes_every_format(results, capsys):
                  "table2-vs-paper.tex", "table2-vs-paper.csv", "table2-vs-scr.md", "table2-vs-scr.tex",
                  "table2-vs-scr.csv", "table2_bars.png"):
         assert (out_dir / name).stat().st_size > 0, name
-    assert not list(out_dir.glob(".*.tmp"))  # atomic writes leave no temporaries
+    assert not list(out_dir.glob(".*.tmp*"))  # atomic writes leave no temporaries
     assert "84.0 ± 4.0" in capsys.readouterr().out
 
 
