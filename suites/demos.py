@@ -116,18 +116,34 @@ def load_demos(task: str, n: int | None = None) -> DemoSet:
     return demos.take(n) if n is not None else demos
 
 
-def rollout_expert(spec, env, expert, seed: int) -> Episode:
-    """One expert episode from ``seed``; states are recorded before each action."""
+#: Seed stream of the execution noise (``action_noise``), apart from every other stream drawn from a seed.
+NOISE_STREAM = 0xDA27
+
+
+def execution_noise(seed: int, horizon: int, shape: tuple, sigma: float) -> np.ndarray:
+    """(horizon, *shape) standard-normal draws x ``sigma`` for episode ``seed``: a function of the seed alone,
+    so a replay re-draws exactly the noise the episode was executed with."""
+    if not sigma:
+        return np.zeros((horizon, *shape))
+    return sigma * np.random.default_rng([int(seed), NOISE_STREAM]).standard_normal((horizon, *shape))
+
+
+def rollout_expert(spec, env, expert, seed: int, action_noise: float = 0.0) -> Episode:
+    """One expert episode from ``seed``; states are recorded before each action.
+
+    ``action_noise`` > 0 (DART, Laskey et al. 2017): the simulator executes the expert's action plus Gaussian
+    noise of that many half-widths of the action range, while the stored label is the expert's own action, so
+    the demonstrations visit the states a cloned policy drifts into, labelled with the expert's correction."""
     obs = env.reset(seed)
     expert.reset(obs)
+    low, high = env.action_bounds
+    noise = execution_noise(seed, spec.horizon, np.shape(low), action_noise) * (high - low) / 2
     states, observations, actions, rewards, successes = [], [], [], [], []
-    for _ in range(spec.horizon):
+    for t in range(spec.horizon):
         states.append(env.physics_state())
         observations.append(obs.state)
-        action = np.asarray(expert.act(obs), dtype=np.float32)
-        low, high = env.action_bounds
-        action = np.clip(action, low, high)
-        obs, reward, info = env.step(action)
+        action = np.clip(np.asarray(expert.act(obs), dtype=np.float32), low, high)
+        obs, reward, info = env.step(executed_action(action, noise[t], low, high) if action_noise else action)
         actions.append(action)
         rewards.append(reward)
         successes.append(info.success)
@@ -135,10 +151,16 @@ def rollout_expert(spec, env, expert, seed: int) -> Episode:
                    np.asarray(rewards, dtype=np.float32), np.asarray(successes, dtype=bool))
 
 
+def executed_action(label: np.ndarray, noise: np.ndarray, low, high) -> np.ndarray:
+    return np.clip(label + noise, low, high).astype(np.float32)
+
+
 def generate_demos(spec, count: int, path: Path | None = None, start_seed: int = 0,
                    max_tries: int | None = None, progress: Callable[[str], None] | None = None,
-                   on_episode: Callable[[Episode, float, bool], None] | None = None) -> DemoSet:
-    """Expert episodes from seeds start_seed, start_seed+1, ... until ``count`` pass the task's quality bar.
+                   on_episode: Callable[[Episode, float, bool], None] | None = None,
+                   action_noise: float = 0.0) -> DemoSet:
+    """Expert episodes from seeds start_seed, start_seed+1, ... until ``count`` pass the task's quality bar
+    (``action_noise``: see ``rollout_expert``; recorded in the set's meta, 0 is the plain expert).
 
     Progress is saved after every episode (``<task>.partial.npz``), so a killed generation resumes there.
     """
@@ -150,6 +172,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
     next_seed = start_seed
     if partial.exists():
         prev = DemoSet.load(partial, verify=False)
+        check_action_noise(spec.name, prev.meta, action_noise)
         episodes = prev.episodes
         rejected = prev.meta.get("rejected", [])
         next_seed = int(prev.meta.get("next_seed", start_seed))
@@ -164,7 +187,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
                     "check the expert settings in the task's config, or lower the count",
                 )
             expert = expert or spec.make_expert(env)
-            ep = rollout_expert(spec, env, expert, next_seed)
+            ep = rollout_expert(spec, env, expert, next_seed, action_noise)
             quality = spec.demo_quality(ep.rewards, ep.successes)
             kept = quality >= spec.demo_quality_bar
             if kept:
@@ -174,7 +197,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
             next_seed += 1
             if on_episode:
                 on_episode(ep, quality, kept)
-            DemoSet(spec.name, episodes, {"rejected": rejected, "next_seed": next_seed}).save(
+            DemoSet(spec.name, episodes, {"rejected": rejected, "next_seed": next_seed, **_noise_meta(action_noise)}).save(
                 partial, partial.with_suffix(".json"))
         settings = expert.settings() if expert is not None else dict(spec.expert)
     finally:
@@ -187,6 +210,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
         "quality": qualities,
         "seeds_tried": next_seed - start_seed,
         "rejected": rejected,
+        **_noise_meta(action_noise),
         "versions": package_versions(),
         "seconds": round(time.time() - t0, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -199,16 +223,32 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
     return demos
 
 
+def _noise_meta(action_noise: float) -> dict:
+    return {"action_noise": float(action_noise)} if action_noise else {}
+
+
+def check_action_noise(task: str, meta: dict, action_noise: float) -> None:
+    """A set is extended or resumed only with the execution noise it was made with."""
+    had = float(meta.get("action_noise", 0.0))
+    if had != float(action_noise):
+        raise UserError(f"the stored demos of {task!r} were made with action noise {had:g}, not {action_noise:g}",
+                        f"pass --action-noise {had:g} to extend them, or --force to generate the set anew")
+
+
 def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float = 1e-6) -> dict:
-    """Replay stored actions from each stored seed and compare the simulator states reached."""
+    """Replay each stored seed with the actions it executed (stored labels, plus the re-drawn execution noise
+    of a DART set) and compare the simulator states reached."""
     env = spec.make_env()
     worst = 0.0
+    sigma = float(demos.meta.get("action_noise", 0.0))
     try:
+        low, high = env.action_bounds
         for ep in demos.episodes[: episodes or len(demos.episodes)]:
             env.reset(ep.seed)
+            noise = execution_noise(ep.seed, len(ep), np.shape(low), sigma) * (high - low) / 2
             for t in range(len(ep)):
                 worst = max(worst, float(np.max(np.abs(env.physics_state() - ep.states[t]))))
-                env.step(ep.actions[t])
+                env.step(executed_action(ep.actions[t], noise[t], low, high) if sigma else ep.actions[t])
     finally:
         env.close()
     return {"task": spec.name, "max_state_error": worst, "ok": worst <= atol,

@@ -246,3 +246,40 @@ def test_rendering_first_then_diffusers_does_not_crash():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=str(Path(__file__).resolve().parent.parent))
     assert out.returncode == 0 and "ok" in out.stdout, (out.returncode, out.stderr[-2000:])
+
+
+@pytest.mark.slow
+def test_dart_demos_store_the_experts_labels_and_replay_with_their_noise(tmp_path, monkeypatch, capsys):
+    """`bench demos --action-noise`: the episode is executed with noise (its states leave the plain expert's),
+    the stored labels are the expert's own actions (replaying them without the noise does not reach the
+    stored states; --verify, which re-draws the noise, does), and a set is only extended with its own noise,
+    refused before any work otherwise."""
+    from bench.cli import main
+    from suites.demos import DemoSet, demo_path
+
+    name = "button-press-topdown"
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "plain"))
+    assert main(["demos", "--task", name, "--count", "1", "--workers", "1"]) == 0
+    plain = DemoSet.load(demo_path(name)).episodes[0]
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "dart"))
+    assert main(["demos", "--task", name, "--count", "1", "--workers", "1", "--action-noise", "0.3"]) == 0
+    demos = DemoSet.load(demo_path(name))
+    ep = demos.episodes[0]
+    assert demos.meta["action_noise"] == 0.3 and ep.seed == plain.seed
+    assert not np.allclose(ep.states[50], plain.states[50])
+    spec = TASKS.get(name)
+    env = spec.make_env()
+    try:
+        env.reset(ep.seed)
+        for t in range(20):
+            env.step(ep.actions[t])
+        assert not np.allclose(env.physics_state(), ep.states[20], atol=1e-6)
+    finally:
+        env.close()
+    capsys.readouterr()
+    assert main(["demos", "--verify", "--task", name]) == 0
+    assert "ok" in capsys.readouterr().out
+    before = sorted(p.name for p in (tmp_path / "dart").iterdir())
+    assert main(["demos", "--task", name, "--count", "2", "--workers", "1"]) == 2
+    assert "made with action noise 0.3" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "dart").iterdir()) == before

@@ -38,6 +38,9 @@ def add_parser(sub):
     p.add_argument("--start-seed", type=int, default=0, help="first seed tried (default 0)")
     p.add_argument("--verify", action="store_true", help="replay stored demos and check states and checksums")
     p.add_argument("--episodes", type=int, default=None, help="with --verify: episodes replayed per task (default all)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="DART: execute the expert's action plus Gaussian noise of SIGMA half-widths of the action "
+                        "range, store the expert's own action (default 0: the plain expert)")
     return p
 
 
@@ -67,14 +70,14 @@ def _paths(name: str):
 
 
 def generate_task(name: str, count: int, force: bool = False, start_seed: int = 0, position: int = 0,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, action_noise: float = 0.0) -> dict:
     """Generate (or extend, or resume) one task's demo set; returns a summary.  Runs in a worker process."""
     import json
 
     from bench.io import write_json
     from bench.progress import Progress
     from bench.registry import TASKS
-    from suites.demos import DemoSet, generate_demos, with_meta
+    from suites.demos import DemoSet, check_action_noise, generate_demos, with_meta
 
     spec = TASKS.get(name)
     final, partial, log_path = _paths(name)
@@ -85,12 +88,14 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
     log: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
     if final.exists() and not partial.exists():
         have = DemoSet.load(final)
+        check_action_noise(name, have.meta, action_noise)
         if len(have.episodes) >= count:
             return {"task": name, "status": "kept", "episodes": len(have.episodes), **_summary(have)}
         # Extend: the stored set becomes the partial set generate_demos resumes from.
         log = list(have.meta.get("episode_log", []))
         DemoSet(name, have.episodes, {"rejected": have.meta.get("rejected", []),
-                                      "next_seed": start_seed + int(have.meta.get("seeds_tried", len(have.episodes)))}
+                                      "next_seed": start_seed + int(have.meta.get("seeds_tried", len(have.episodes))),
+                                      **({"action_noise": action_noise} if action_noise else {})}
                 ).save(partial, partial.with_suffix(".json"))
         write_json(log_path, log)
     done = 0
@@ -114,7 +119,7 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
         bar.set_postfix(seed=ep.seed, quality=f"{quality:.1f}", tried=len(log))
 
     try:
-        demos = generate_demos(spec, count, start_seed=start_seed, on_episode=on_episode)
+        demos = generate_demos(spec, count, start_seed=start_seed, on_episode=on_episode, action_noise=action_noise)
     finally:
         bar.close()
     demos = with_meta(demos, episode_log=log)
@@ -145,17 +150,36 @@ def _generate_all(specs, args) -> list[dict]:
     if workers < 1:
         raise UserError(f"--workers {workers} is not a positive number", "give --workers 1 or more")
     if workers == 1 or len(jobs) == 1:
-        return [generate_task(n, c, args.force, args.start_seed, 0) for n, c in jobs]
+        return [generate_task(n, c, args.force, args.start_seed, 0, action_noise=args.action_noise) for n, c in jobs]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     results = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = [pool.submit(generate_task, n, c, args.force, args.start_seed, i) for i, (n, c) in enumerate(jobs)]
+        futures = [pool.submit(generate_task, n, c, args.force, args.start_seed, i, action_noise=args.action_noise)
+                   for i, (n, c) in enumerate(jobs)]
         for f in futures:
             results.append(f.result())
     return results
+
+
+def _check_stored_noise(specs, action_noise: float) -> None:
+    """Before any work: a stored or partial set is kept, extended or resumed only with its own action noise."""
+    import json
+
+    from suites.demos import check_action_noise
+
+    for spec in specs:
+        final, partial, _ = _paths(spec.name)
+        for meta in (partial.with_suffix(".json"), final.with_suffix(".json")):
+            if meta.exists():
+                try:
+                    stored = json.loads(meta.read_text())
+                except ValueError:
+                    continue  # an unreadable set is reported by the loader, with its fix
+                check_action_noise(spec.name, stored, action_noise)
+                break
 
 
 def _print_report(results: list[dict]) -> None:
@@ -226,11 +250,16 @@ def run(args) -> int:
     specs = select_tasks(args.suite, args.task)
     if args.count is not None and args.count < 1:
         raise UserError(f"--count {args.count} is not a positive number", "give --count 1 or more")
+    if not (0.0 <= args.action_noise < 10.0) or args.action_noise != args.action_noise:
+        raise UserError(f"--action-noise {args.action_noise} is not a noise scale",
+                        "give 0 (the plain expert) or a small positive number of action half-widths, e.g. 0.1")
     if args.verify:
         return _verify(specs, args, explicit=bool(args.task))
     missing = [s.name for s in specs if s.suite not in DEFAULT_COUNT and args.count is None]
     if missing:
         raise UserError(f"no default demo count for {missing}", "give --count")
+    if not args.force:
+        _check_stored_noise(specs, args.action_noise)
     results = _generate_all(specs, args)
     _print_report(results)
     return 0
