@@ -30,6 +30,13 @@ Nor SigLIP 2's LocCa decoder (captioning only: a 2-layer causal decoder reading 
 cross-attention predicts each frame's "<task>: <state phrase>", weight 1, from the start; its loss falls to
 0.09, so the tokens do carry the phrases): 0.378 vs the twin's 0.389 (seed 0), 5/12; reacher rises to 0.295
 and walker-walk falls to 0.100: the coarse phrases are learnt in place of the joint angles.
+Nor is it the last block alone (the attention-pooling head reads every last-block token, where CLIP's class-token
+pooling leaves its last patch tokens outside the loss): probed at every depth (``hidden_states``, seeds 0-2), the
+shipped tower falls from 0.391 at its patch embeddings (10/12 over the twins) to 0.382 / 0.373 / 0.371 / 0.375
+after blocks 1-4 and 0.383 after the post norm, while its twins stay 0.385-0.398 at every depth: each trained
+block drops some of the state.  Nor the starting point (transformers' SigLIP init probes 0.382, the twins' PyTorch
+per-layer defaults 0.391): trained from the twins' own init (``bench.probe.randomize``, seed 0), 0.386 vs 0.391
+(seeds 0-2), 6/12.
 """
 from __future__ import annotations
 
