@@ -122,6 +122,7 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
                             "which takes no context", "give the method an SD-based encoder or no condition")
         cond = override(CONDITIONS.get(meth.condition), meth.condition_options, "condition.")
         cond = override(cond, sections["condition"], "condition.")
+        cond.validate()
     elif sections["condition"]:
         raise UserError(f"method {meth.name!r} has no condition to set {sorted(sections['condition'])} on",
                         "drop the condition.* settings")
@@ -133,6 +134,10 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
             raise UserError(f"encoder {enc.name!r} has no weights: looked in {report.get('looks_in')}",
                             report.get("fix", f"set {enc.weights_env_var()} or --set encoder.weights=PATH; "
                                               "see `bench weights`; or use --profile tiny"))
+    if check_weights:  # the run happens here: it renders (or steps a simulator that may)
+        from suites.render import check_gl_setting
+
+        check_gl_setting()
     logging = override(LoggingConfig(), sections["logging"], "logging.").check()
     return RunConfig(spec, meth, int(seed), prof, enc, cond, logging)
 

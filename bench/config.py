@@ -60,7 +60,9 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         if hint is str:
             return str(value)
     except (TypeError, ValueError) as e:
-        raise UserError(f"bad value {value!r} for {key}", f"it must be a {hint.__name__}") from e
+        kind = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string"}.get(
+            hint.__name__, f"a {hint.__name__}")
+        raise UserError(f"bad value {value!r} for {key}", f"it must be {kind}") from e
     return value
 
 

@@ -59,6 +59,10 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     from bench.errors import UserError
 
     path = Path(path)
+    blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is a file, not a folder",
+                        "give a folder path (one that exists or can be created)")
     try:
         path.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=path)
@@ -67,6 +71,17 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     except OSError as e:
         raise UserError(f"{what} {str(path)!r} is not writable: {e.strerror or e}",
                         "give a folder you can write to (or fix its permissions)") from e
+    return path
+
+
+def check_writable_file(path: str | Path, what: str = "file") -> Path:
+    """An output file's folder is writable and the path is not a folder: checked before the work that makes it."""
+    from bench.errors import UserError
+
+    path = Path(path)
+    if path.is_dir() or str(path).endswith(("/", os.sep)):
+        raise UserError(f"{what} {str(path)!r} is a folder, not a file", "give the path of the file to write")
+    check_writable_dir(path.parent, f"{what}'s folder")
     return path
 
 

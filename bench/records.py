@@ -42,6 +42,8 @@ def record_path(results_dir: str | Path, profile: str, suite: str, task: str, me
 
 
 def validate(record: dict[str, Any]) -> dict[str, Any]:
+    if not isinstance(record, dict):
+        raise UserError(f"a record is a JSON object, not {type(record).__name__}", "delete it and rerun that run")
     problems = []
     for key, typ in REQUIRED.items():
         if key not in record:

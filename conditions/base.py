@@ -57,6 +57,10 @@ class ConditionConfig:
     def build(self, inputs: ConditionInputs) -> "Condition":
         ...
 
+    def validate(self) -> None:
+        """UserError for settings that cannot work, from the config alone: called when a run is resolved, so a
+        bad ``--set condition.*`` stops before any work (and leaves no failed record)."""
+
     def cache_key(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["class"] = type(self).__name__

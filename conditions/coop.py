@@ -14,6 +14,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from bench.errors import UserError
 from bench.registry import CONDITIONS
 from conditions.base import Condition, ConditionConfig, ConditionInputs
 from conditions.text import TextCondition
@@ -62,6 +63,15 @@ class CoOpConfig(ConditionConfig):
     n_ctx: int = 4
     #: Init std of the prefix rows (CoOp's random init).
     init_std: float = 0.02
+
+    def validate(self) -> None:
+        from encoders.text import MAX_LENGTH
+
+        if not 1 <= self.n_ctx <= MAX_LENGTH - 3:
+            raise UserError(f"condition {self.name!r}: n_ctx={self.n_ctx}",
+                            f"learn 1 to {MAX_LENGTH - 3} context rows (paper: 4), leaving room for a word, bos and eos")
+        if not self.init_std >= 0:
+            raise UserError(f"condition {self.name!r}: init_std={self.init_std}", "use a non-negative std (CoOp: 0.02)")
 
     def build(self, inputs: ConditionInputs) -> Condition:
         return CoOpCondition(self, inputs)

@@ -224,6 +224,36 @@ class OrcaConfig(ConditionConfig):
     #: Init std of p_t (random init, as CoOp's context).
     init_std: float = 0.02
 
+    def validate(self) -> None:
+        from bench.registry import ENCODERS
+        from encoders.text import MAX_LENGTH
+
+        where = f"condition {self.name!r}"
+        if not (self.use_task_prompt or self.use_visual_prompt):
+            raise UserError(f"{where} has neither a task nor a visual prompt",
+                            "set use_task_prompt=true or use_visual_prompt=true (or use the null condition)")
+        n_t = self.n_task_tokens if self.use_task_prompt else 0
+        n_v = self.n_visual_tokens if self.use_visual_prompt else 0
+        if self.use_task_prompt and self.n_task_tokens < 1:
+            raise UserError(f"{where}: n_task_tokens={self.n_task_tokens}", "use 1 or more (paper: 4)")
+        if self.use_visual_prompt:
+            side = math.isqrt(max(self.n_visual_tokens, 0))
+            if self.n_visual_tokens < 1 or side * side != self.n_visual_tokens:
+                raise UserError(f"{where}: n_visual_tokens={self.n_visual_tokens} is not a positive square number",
+                                "use a square (16 = a 4x4 grid, the paper's value)")
+            ENCODERS.get(self.visual_encoder)  # the UserError lists the names
+        if 2 + n_t + n_v > MAX_LENGTH:
+            raise UserError(f"{where}: {n_t} task + {n_v} visual tokens do not fit CLIP's {MAX_LENGTH} positions",
+                            f"use at most {MAX_LENGTH - 2} tokens in all")
+        if self.projection_layers < 1:
+            raise UserError(f"{where}: projection_layers={self.projection_layers}",
+                            "use at least one convolution (paper: a small conv layer)")
+        if self.projection_kernel < 1 or self.projection_kernel % 2 == 0:
+            raise UserError(f"{where}: projection_kernel={self.projection_kernel}",
+                            "use an odd kernel size (1, 3, 5, ...: the grid keeps its size; paper: 3)")
+        if not self.init_std >= 0:
+            raise UserError(f"{where}: init_std={self.init_std}", "use a non-negative std (0.02)")
+
     def build(self, inputs: ConditionInputs) -> Condition:
         return OrcaCondition(self, inputs)
 

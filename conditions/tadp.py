@@ -22,6 +22,7 @@ Choices the papers leave open (config fields): S* starts from the embedding of `
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar
@@ -214,6 +215,17 @@ class TadpConfig(ConditionConfig):
     #: caption); True: one per run seed.
     per_seed: bool = False
     inversion_seed: int = 0
+
+    def validate(self) -> None:
+        where = f"condition {self.name!r}"
+        if not self.init_word.strip() or len(self.init_word.split()) != 1:
+            raise UserError(f"{where}: init_word={self.init_word!r} is not one word",
+                            "choose a single word whose BPE is one token (default: simulation)")
+        for key, least in (("batch_size", 1), ("max_frames", 1)):
+            if getattr(self, key) < least:
+                raise UserError(f"{where}: {key}={getattr(self, key)}", f"use {least} or more")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"{where}: lr={self.lr}", "use a positive, finite learning rate (default 5e-3)")
 
     def build(self, inputs: ConditionInputs) -> Condition:
         return TadpCondition(self, inputs)

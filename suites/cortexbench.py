@@ -289,7 +289,10 @@ def import_pickle(file: str | Path, task: str, check_env: bool = True) -> Import
     if not file.is_file():
         raise UserError(f"no file at {str(file)!r}", "give the path of a CortexBench .pickle")
     raw = file.read_bytes()
-    paths = safe_load(raw)
+    try:
+        paths = safe_load(raw)
+    except UserError as e:  # the loader knows bytes, not paths: name the file
+        raise UserError(f"{str(file)!r}: {e.problem}", e.fix) from e
     action_dim = None
     if check_env:
         with spec.make_env() as env:

@@ -26,6 +26,19 @@ RENDER_SETTINGS = {"offsamples": 0, "shadows": False, "reflections": False, "sky
 _BACKENDS = ("egl", "osmesa")
 
 
+#: What mujoco's gl_context accepts as MUJOCO_GL on any platform (glfw, glx, wgl, cgl need a display).
+_KNOWN_GL = (*_BACKENDS, "glfw", "glx", "wgl", "cgl", "enable", "enabled", "on", "true", "1", "",
+             "disable", "disabled", "off", "false", "0")
+
+
+def check_gl_setting() -> None:
+    """A MUJOCO_GL that mujoco would refuse at its first frame, refused before any work."""
+    chosen = os.environ.get("MUJOCO_GL")
+    if chosen is not None and chosen.lower().strip() not in _KNOWN_GL:
+        raise UserError(f"MUJOCO_GL={chosen!r} is not a rendering backend mujoco knows",
+                        "use MUJOCO_GL=egl (headless, the default) or osmesa (its fallback)")
+
+
 def ensure_gl_backend() -> str:
     """Pick MUJOCO_GL (respecting the user's choice) and check that a context can be created."""
     chosen = os.environ.get("MUJOCO_GL")

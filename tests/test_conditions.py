@@ -235,3 +235,30 @@ def test_orca_full_size_condition_has_the_papers_10_6M_learnable_parameters():
     total = c.n_task_tokens * d + sum(p.numel() for p in proj.parameters())
     assert total == 10_621_440 and round(total / 1e6, 1) == 10.6
     assert proj(torch.zeros(2, 768, 16, 16)).shape == (2, 16, d)  # DINOv2-base at 224 px: 16x16 patches
+
+
+@pytest.mark.parametrize("name", CONDITIONS.names())
+def test_registered_conditions_validate(name):
+    CONDITIONS.get(name).validate()  # every shipped entry is a working configuration
+
+
+@pytest.mark.parametrize("method, setting, expect", [
+    ("orca", {"condition.n_task_tokens": -1}, "n_task_tokens=-1"),
+    ("orca", {"condition.n_visual_tokens": 15}, "not a positive square"),
+    ("orca", {"condition.n_visual_tokens": 81}, "do not fit CLIP's 77 positions"),
+    ("orca", {"condition.projection_kernel": 0}, "projection_kernel=0"),
+    ("orca", {"condition.projection_layers": 0}, "projection_layers=0"),
+    ("orca", {"condition.visual_encoder": "nonsense"}, "unknown encoder 'nonsense'"),
+    ("orca", {"condition.use_task_prompt": "false", "condition.use_visual_prompt": "false"}, "neither a task nor"),
+    ("coop", {"condition.n_ctx": 0}, "n_ctx=0"),
+    ("tadp", {"condition.batch_size": 0}, "batch_size=0"),
+    ("tadp", {"condition.lr": "nan"}, "lr=nan"),
+    ("tadp", {"condition.init_word": "two words"}, "is not one word"),
+])
+def test_bad_condition_settings_stop_when_the_run_is_resolved(method, setting, expect):
+    """Found from the config alone, before any frame is rendered or any record written."""
+    from bench.build import resolve_run
+    from bench.errors import UserError
+
+    with pytest.raises(UserError, match=expect):
+        resolve_run("reacher-easy", method, 0, "tiny", setting, check_weights=False)

@@ -229,6 +229,64 @@ def test_an_unwritable_results_dir_fails_before_the_run(tmp_path, cache, monkeyp
         sw.sweep([GRID], "local", seeds=(0,), results_dir=blocker / "results", overrides=FAST, log=lambda _: None)
 
 
+def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """Every command that writes a file or folder checks it first: exit 2 naming the flag, the work never starts."""
+    import bench.attention
+    import bench.fig3a
+    import bench.perf
+    import bench.probe
+    import bench.report
+    from bench.registry import RECIPES
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    never = lambda *a, **k: pytest.fail("the work started")  # noqa: E731
+    for module, name in ((bench.probe, "run_probes"), (bench.perf, "run_perf"), (bench.attention, "run_figure"),
+                         (bench.report, "build_report"), (bench.fig3a, "write_fig3a")):
+        monkeypatch.setattr(module, name, never)
+    monkeypatch.setattr(type(RECIPES.get("clip-small")), "run", never)
+    cases = [
+        (["pretrain", "clip-small", "--out", str(blocker)], "--out"),
+        (["probe", "--rows", "vc1", "--task", "reacher-easy", "--out", str(blocker / "p")], "--out"),
+        (["perf", "--sizes", "tiny", "--encoders", "cnn", "--json", str(blocker / "p.json")], "--json's folder"),
+        (["attention", "--task", "relocate", "--method", "scr", "--out", str(blocker / "a.png")], "--out's folder"),
+        (["report", "--out", str(blocker / "index.html")], "--out's folder"),
+        (["report", "--out", str(tmp_path)], "is a folder, not a file"),
+        (["figure", "fig3a", "--out", str(blocker / "f.png")], "--out's folder"),
+        (["table", "table1", "--results-dir", str(tmp_path / "no-such-results")], "no results folder"),
+    ]
+    for argv, expect in cases:
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and expect in err and "Traceback" not in err, (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"], "nothing written"
+
+
+def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path))
+    cases = [(["demos", "--task", "reacher-easy", "--start-seed", "-5"], "bad --start-seed -5"),
+             (["demos", "--verify", "--task", "pen", "--episodes", "0"], "bad --episodes 0"),
+             (["demos", "--task", "pen", "--workers", "0"], "bad --workers 0"),
+             (["demos", "--task", "pen", "--action-noise", "-1"], "is not a noise scale"),
+             (["probe", "--seeds=-1"], "bad --seeds '-1'"),
+             (["probe", "--seeds", "0,0"], "bad --seeds '0,0'"),
+             (["sweep", "table2", "--launcher", "ray", "--ray-cpus-per-run", "-1"], "bad --ray-cpus-per-run -1"),
+             (["sweep", "table2", "--ray-timeout", "-5"], "bad --ray-timeout -5"),
+             (["sweep", "table2", "--tasks", ""], "empty --tasks"),
+             (["perf", "--batch", "0"], "bad --batch 0"), (["perf", "--repeats", "0"], "bad --repeats 0"),
+             (["perf", "--image-size", "-1"], "bad --image-size -1"),
+             (["perf", "--device", "nonsense"], "unknown device 'nonsense'"),
+             (["demos", "--verify", "--task", "pen"], "MUJOCO_GL='nonsense' is not a rendering backend"),
+             (["run", "--task", "pen", "--method", "scr", "--results-dir", str(tmp_path)], "MUJOCO_GL='nonsense'")]
+    for argv, expect in cases:
+        if "MUJOCO_GL" in expect:
+            monkeypatch.setenv("MUJOCO_GL", "nonsense")
+        rc = main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and expect in err[0] and len(err) == 2, (argv, err)
+    assert not list(tmp_path.iterdir()), "nothing generated"
+
+
 def test_bad_files_and_flags_give_one_line(tmp_path, capsys, monkeypatch):
     cases = [
         (["run", "--task", "drawer-open", "--method", "state-oracle", "--config", str(tmp_path)], "is a folder"),
@@ -244,6 +302,8 @@ def test_bad_files_and_flags_give_one_line(tmp_path, capsys, monkeypatch):
     record_dir.mkdir(parents=True)
     (record_dir / "seed0.json").write_text('{"schema": 1, "sta')
     cases.append((["eval", "--run", str(record_dir / "seed0.json")], "cannot read record"))
+    (record_dir / "seed1.json").write_text("[1]")
+    cases.append((["eval", "--run", str(record_dir / "seed1.json")], "a record is a JSON object, not list"))
     for argv, expect in cases:
         rc = main(argv)
         err = capsys.readouterr().err.strip().splitlines()

@@ -50,6 +50,10 @@ def run(args) -> int:
 
     if args.columns < 1:
         raise UserError(f"bad --columns {args.columns}", "show at least one frame")
+    if args.out:
+        from bench.io import check_writable_file
+
+        check_writable_file(args.out, "--out")
     path, notes = run_figure(
         args.task, args.method, seed=args.seed, profile=args.profile, overrides=parse_assignments(args.set),
         run=args.run, columns=args.columns, episode=args.episode,

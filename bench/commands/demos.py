@@ -247,9 +247,16 @@ def run(args) -> int:
         return _import(args)
     if args.file:
         raise UserError(f"unexpected argument {args.file!r}", "did you mean `bench demos import FILE --task TASK`?")
+    from suites.render import check_gl_setting
+
+    check_gl_setting()
     specs = select_tasks(args.suite, args.task)
     if args.count is not None and args.count < 1:
         raise UserError(f"--count {args.count} is not a positive number", "give --count 1 or more")
+    for flag, value in (("--start-seed", args.start_seed), ("--episodes", args.episodes), ("--workers", args.workers)):
+        least = 0 if flag == "--start-seed" else 1
+        if value is not None and value < least:
+            raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
     if not (0.0 <= args.action_noise < 10.0) or args.action_noise != args.action_noise:
         raise UserError(f"--action-noise {args.action_noise} is not a noise scale",
                         "give 0 (the plain expert) or a small positive number of action half-widths, e.g. 0.1")

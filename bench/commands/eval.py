@@ -117,9 +117,13 @@ def run(args) -> int:
         _retrain_if_missing(args.run, progress=not args.quiet)
     cfg, agent, ck, spec = load_saved_agent(args.run)
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
+    out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
+    if args.video:
+        from bench.io import check_writable_dir
+
+        check_writable_dir(out_dir, "the videos folder")
     with Evaluator(agent, cfg, spec, args.workers) as evaluator:
         eps = evaluator(episodes, args.video)
-    out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
     for ep in eps:
         frames = ep.pop("_video", None)
         if frames is not None:

@@ -48,7 +48,10 @@ def run(args) -> int:
         return 0
     names = [n for t in (args.task or []) for n in t.split(",") if n]
     if not names:
-        raise UserError("bench expert train needs --task", f"one of {[s.name for s in sac]}")
+        raise UserError("bench expert train needs --task",
+                        f"one of {', '.join(s.name for s in sac)}" if sac else
+                        "no task has an RL expert yet: give one SAC settings first (`sac={\"steps\": 100_000}` in its "
+                        "entry of suites/dmc.py), then --task NAME")
     specs = [TASKS.get(n) for n in names]
     wrong = [s.name for s in specs if s.expert.get("kind") != "sac"]
     if wrong:

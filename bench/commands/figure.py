@@ -37,6 +37,10 @@ def run(args) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     for t in tasks or []:
         TASKS.get(t)
+    if args.out:
+        from bench.io import check_writable_file
+
+        check_writable_file(args.out, "--out")
     path, frame = write_fig3a(args.results_dir, args.profile, tasks, args.out)
     print(f"wrote {path} ({frame['task'].nunique()} tasks, {len(frame)} bars) and {path.with_suffix('.csv')}")
     return 0

@@ -35,12 +35,22 @@ def run(args) -> int:
     bad = [s for s in sizes if s not in ("tiny", "full")]
     if bad:
         raise UserError(f"unknown size(s) {bad}", "use --sizes tiny,full")
+    for flag, value, least in (("--batch", args.batch, 1), ("--image-size", args.image_size, 8),
+                               ("--warmup", args.warmup, 0), ("--repeats", args.repeats, 1)):
+        if value < least:
+            raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    if args.device != "cpu" and not args.device.startswith("cuda"):
+        raise UserError(f"unknown device {args.device!r}", "use cpu, cuda or cuda:N")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"device {args.device!r} asked for but CUDA is not available", "use --device cpu")
     if args.device == "cpu" and args.dtype != "float32":
         raise UserError(f"{args.dtype} weights on the CPU are not a meaningful latency",
                         "use --dtype float32 on the CPU; --precision bf16 for bf16 autocast")
     encoders = tuple(e.strip() for e in args.encoders.split(",")) if args.encoders else DEFAULT_ENCODERS
+    if args.json:
+        from bench.io import check_writable_file
+
+        check_writable_file(args.json, "--json")
     res = run_perf(sizes, encoders, args.device, args.batch, args.image_size, args.warmup, args.repeats, args.dtype,
                    sd=not args.no_sd, orca=not args.no_orca, say=lambda s: print(s, file=sys.stderr, flush=True),
                    precision=args.precision)

@@ -64,9 +64,15 @@ def run(args) -> int:
             print(f"corpus {t}: {len(c.frames)} frames ({len(c.split('train'))} train, {len(c.split('val'))} val, "
                   f"{len(c.split('test'))} test)", flush=True)
         return 0
+    for word in ("all", "corpus"):
+        if word in args.names and len(args.names) > 1:
+            raise UserError(f"{word!r} stands alone", f"run `bench pretrain {word}`, or name recipes without it")
     names = RECIPES.names() if args.names == ["all"] else args.names
     for n in names:
         RECIPES.get(n)  # unknown names fail before any work
+    from bench.io import check_writable_dir
+
+    check_writable_dir(root, "--out")
     for name in order(names):
         cfg = RECIPES.get(name)
         if args.steps is not None:

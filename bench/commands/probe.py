@@ -56,6 +56,8 @@ def run(args) -> int:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:
         raise UserError(f"bad --seeds {args.seeds!r}", "give comma-separated integers, e.g. 0,1") from None
+    if min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise UserError(f"bad --seeds {args.seeds!r}", "give distinct non-negative integers, e.g. 0,1")
     groups = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
               "sd": probe.sd_rows()}
     rows = []
@@ -73,9 +75,11 @@ def run(args) -> int:
         if not report.get("found"):
             raise UserError(f"no weights for {row.label}: {report.get('problem', report.get('looks_in'))}",
                             "run `bench pretrain all` (or git checkout -- weights/)")
+    from bench.io import check_writable_dir
+
+    out = check_writable_dir(output_folder(args.rows, args.out), "--out")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True))
-    out = output_folder(args.rows, args.out)
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "r2", "val_r2", "alpha"])

@@ -19,5 +19,9 @@ def run(args) -> int:
     from bench.report import build_report
 
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
+    if args.out:
+        from bench.io import check_writable_file
+
+        check_writable_file(args.out, "--out")
     print(build_report(args.results_dir, profile, args.out))
     return 0

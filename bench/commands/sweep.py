@@ -60,6 +60,16 @@ def run(args) -> int:
     profile = get_profile(args.profile)
     if args.jobs is not None and args.jobs < 1:
         raise UserError(f"bad --jobs {args.jobs}", "give --jobs 1 or more (default: the CPU cores)")
+    for flag, value, least in (("--slurm-gpus", args.slurm_gpus, 0), ("--slurm-cpus", args.slurm_cpus, 1),
+                               ("--slurm-time", args.slurm_time, 1), ("--slurm-mem-gb", args.slurm_mem_gb, 0),
+                               ("--slurm-array-parallelism", args.slurm_array_parallelism, 0),
+                               ("--ray-cpus-per-run", args.ray_cpus_per_run, 0),
+                               ("--ray-gpus-per-run", args.ray_gpus_per_run, 0), ("--ray-timeout", args.ray_timeout, 0)):
+        if not value >= least:  # before a cluster is asked for anything
+            raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more (see `bench sweep --help`)")
+    for flag, text in (("--tasks", args.tasks), ("--methods", args.methods)):
+        if text is not None and not parse_list(text):
+            raise UserError(f"empty {flag}", f"name at least one, comma-separated, or leave {flag} out for the whole grid")
     overrides = collect_overrides(args)
     overrides.update(logging_overrides(args.tensorboard, args.wandb, args.wandb_project, args.wandb_entity))
     if args.launcher == "local" and not args.dry_run:  # runs start here: CUDA must be here (slurm/ray: on the nodes)

@@ -43,8 +43,15 @@ def run(args) -> int:
         raise unknown_name("format", fmt, FORMATS + ("all",))
     if args.compare not in (None, "paper"):
         raise unknown_name("comparison", args.compare, ("paper",))
+    from pathlib import Path
+
+    from bench.io import check_writable_dir
     from bench.records import check_profile_label
 
+    if not Path(args.results_dir).is_dir():  # a misspelled folder would render an empty table, exit 0
+        raise UserError(f"no results folder {str(args.results_dir)!r}",
+                        "give --results-dir a folder that holds runs/ (results/ of the repository by default)")
+    check_writable_dir(args.results_dir, "--results-dir")  # the tables are written under it
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     formats = FORMATS if fmt == "all" else (fmt,)
     for grid in resolve(args.tables):
