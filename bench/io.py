@@ -58,6 +58,8 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     found before a run starts, not after hours of training."""
     from bench.errors import UserError
 
+    if not str(path).strip():  # Path("") is the working folder: an empty flag would write there unasked
+        raise UserError(f"{what} is empty", f"give {what} a folder path")
     path = Path(path)
     blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
     if blocker is not None:
