@@ -274,6 +274,7 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
              (["sweep", "table2", "--ray-timeout", "-5"], "bad --ray-timeout -5"),
              (["sweep", "table2", "--tasks", ""], "empty --tasks"),
              (["run", "--task", "pen", "--method", "state-oracle", "--results-dir", ""], "--results-dir is empty"),
+             (["figure", "fig3a", "--profile", "nonsense"], "unknown profile 'nonsense'"),
              (["perf", "--batch", "0"], "bad --batch 0"), (["perf", "--repeats", "0"], "bad --repeats 0"),
              (["perf", "--image-size", "-1"], "bad --image-size -1"),
              (["perf", "--device", "nonsense"], "unknown device 'nonsense'"),

@@ -32,7 +32,10 @@ def run(args) -> int:
     if args.name not in FIGURES:
         raise unknown_name("figure", args.name, FIGURES)
     from bench.fig3a import write_fig3a
+    from bench.records import check_profile_label
     from bench.registry import TASKS
+
+    check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     for t in tasks or []:
