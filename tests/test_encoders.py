@@ -185,8 +185,13 @@ def sd_inputs(enc, n=2):
 
 
 def test_sd_features_bit_identical_between_computes(sd):
+    """At one torch thread, as every run computes (``profile.torch_threads``): with two, the CPU GEMM splits the
+    rows of the cross-attention's output projection between threads, and on some CPUs (seen on an AMD EPYC) a
+    row's last bit then depends on its position in the batch."""
+    from bench.runner import torch_threads
+
     z, ctx = sd_inputs(sd)
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         a, b = sd.features(z, ctx), sd.features(z.clone(), ctx.clone())
         flipped = sd.features(z.flip(0), ctx)
     assert torch.equal(a, b)
