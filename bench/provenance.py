@@ -38,6 +38,18 @@ def git_commit() -> str:
         return "unknown"
 
 
+def cpu_model() -> str:
+    """The CPU's model name: fp32 kernels differ in their last bits between CPU models (the committed small
+    records, made on machines with AMX-BF16, do not reproduce bit for bit on an AMD EPYC), so a record says which."""
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8", errors="replace"):
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def machine() -> dict[str, str]:
     import torch
 
@@ -45,6 +57,9 @@ def machine() -> dict[str, str]:
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
+        # The vector ISA torch's CPU kernels dispatch to (AVX512, AVX2, ...).
+        "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
         "cpus": str(os.cpu_count()),
         "device": device,
         "python": platform.python_version(),

@@ -39,6 +39,8 @@ def test_record_is_complete(oracle_record):
     assert rec["git_commit"] and rec["profile"].startswith("tiny-") and rec["profile_base"] == "tiny"
     assert rec["timings"]["ms_per_frame"] > 0
     assert rec["torch_threads"] == get_profile("tiny").torch_threads == 1  # the same count on any machine
+    # fp32 kernels differ between CPU models: the record names the CPU, so "same machine" can be checked
+    assert rec["machine"]["cpu_model"] and rec["machine"]["cpu_capability"] not in ("", "None")
     assert rec["train"]["learnable_params"]["total"] > 0 and len(rec["train"]["loss"]) == 4
     assert read_record(rec["_path"])["best"] == rec["best"]
     assert not checkpoint_path(results, resolve_run("drawer-open", "state-oracle", 0, "tiny", SMALL), partial=True).exists()
