@@ -119,7 +119,7 @@ def test_cli_refuses_malicious_file_with_one_line(demos_dir, capsys):
     f.write_bytes(pickle.dumps([_Evil(marker)]))
     assert main(["demos", "import", str(f), "--task", "reacher-easy"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[0].startswith("bench: error: refused to load global") and len(err) == 2
+    assert err[0].startswith(f"bench: error: {str(f)!r}: refused to load global") and len(err) == 2
     assert not marker.exists()
     assert not (demos_dir / "demos" / "imported" / "reacher-easy.npz").exists()
 

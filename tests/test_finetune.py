@@ -107,10 +107,29 @@ def test_starts_identical_to_the_frozen_encoder(name, mode):
 
 
 # -- training moves the trainable parameters only, and lowers a toy loss ----------------------------------
+def one_key_attention_parameters(enc, x, ctx) -> set[str]:
+    """Parameters of the query and key projections of self-attentions over a single token (the tiny U-Net's
+    1x1 mid block): the softmax of one score is 1 whatever q and k are, so their gradient is zero up to rounding
+    (Adam moved them on a CPU whose softmax backward left a tiny non-zero; on an AMD EPYC it is exactly 0)."""
+    single, hooks = [], []
+    for mname, m in enc.named_modules():
+        if mname.endswith("attn1"):
+            hooks.append(m.register_forward_pre_hook(
+                lambda mod, args, mname=mname: single.append(mname) if args and args[0].dim() == 3 and args[0].shape[1] == 1 else None))
+    try:
+        with torch.no_grad():
+            enc.features(x, ctx)
+    finally:
+        for h in hooks:
+            h.remove()
+    return {n for n, _ in enc.named_parameters() for a in single if n.startswith((f"{a}.to_q.", f"{a}.to_k."))}
+
+
 @pytest.mark.parametrize("name,mode", [("sd15", "lora"), ("vc1", "adapter"), ("sd15", "full"), ("vc1", "full")])
 def test_steps_change_only_trainable_parameters_and_lower_the_loss(name, mode):
     enc = build(name, mode)
     x, ctx = inputs(enc)
+    no_gradient = one_key_attention_parameters(enc, x, ctx)
     with torch.no_grad():
         target = enc.features(x, ctx) + torch.randn_like(enc.features(x, ctx))
     before = {n: p.detach().clone() for n, p in enc.named_parameters()}
@@ -125,7 +144,9 @@ def test_steps_change_only_trainable_parameters_and_lower_the_loss(name, mode):
         losses.append(loss.item())
     assert losses[-1] < losses[0], losses
     for n, p in enc.named_parameters():
-        if p.requires_grad:
+        if p.requires_grad and n in no_gradient:  # in the graph; zero, or rounding noise, by the CPU
+            assert p.grad is not None and p.grad.abs().max() < 1e-6, f"{n}: one key, yet a real gradient"
+        elif p.requires_grad:
             assert not torch.equal(p, before[n]), f"trainable {n} did not move"
         else:
             assert torch.equal(p, before[n]) and p.grad is None, f"frozen {n} changed or got a gradient"
