@@ -23,6 +23,17 @@ class Retrained:
     #: What differs, in words ("" when reproduced).
     difference: str
     seconds: float
+    #: The CPU model the record names ("" for records made before records named it), and this machine's.
+    recorded_cpu: str = ""
+    this_cpu: str = ""
+
+    def cpu_note(self) -> str:
+        """Why a rerun on another CPU may differ, or "" when the record names this machine's CPU."""
+        if self.recorded_cpu == self.this_cpu:
+            return ""
+        made = f"on {self.recorded_cpu!r}" if self.recorded_cpu else "on a CPU it does not name"
+        return (f"the record was made {made}, this machine is {self.this_cpu!r}: fp32 kernels round differently "
+                "between CPU models (README, 'Reproducibility has a machine in it')")
 
 
 def _plain(x: Any) -> Any:
@@ -76,5 +87,8 @@ def retrain(record_path: str | Path, progress: bool = True) -> Retrained:
         rerun = execute(cfg, key.results_dir, progress=progress)
     if not key.checkpoint.exists():  # execute's job; say so rather than fail later on a missing file
         raise RuntimeError(f"retraining wrote no checkpoint at {key.checkpoint}")
+    from bench.provenance import cpu_model
+
     diff = difference(record, rerun)
-    return Retrained(key.checkpoint, not diff, diff, time.time() - t0)
+    return Retrained(key.checkpoint, not diff, diff, time.time() - t0,
+                     str((record.get("machine") or {}).get("cpu_model", "")), cpu_model())

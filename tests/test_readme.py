@@ -154,8 +154,9 @@ def test_readme_command_works_as_written(command, fresh_clone, tmp_path):
     assert "Traceback" not in said, said[-3000:]
     for notice in NOISE:
         assert notice not in said, f"`{command}` printed the silenced notice {notice!r}"
-    if "--retrain" in argv:  # a committed record, recreated: its evaluations must come out again
-        assert "reproduces the record exactly" in out.stderr, out.stderr[-2000:]
+    if "--retrain" in argv:  # a committed record, recreated: its evaluations must come out again, on its CPU
+        assert ("reproduces the record exactly" in out.stderr
+                or "fp32 kernels round differently between CPU models" in out.stderr), out.stderr[-2000:]
 
 
 def _check_parses(argv: list[str], clone: Path) -> None:

@@ -48,3 +48,16 @@ def test_difference_names_what_a_rerun_changed():
     other = json.loads(RECORD.read_text())
     other["train"]["loss"][0] += 1e-9
     assert difference(rec, other) == "the training losses differ"
+
+
+def test_a_rerun_on_another_cpu_says_so():
+    from pathlib import Path
+
+    from bench.retrain import Retrained
+
+    def note(recorded, here):
+        return Retrained(Path("x.pt"), False, "losses differ", 1.0, recorded, here).cpu_note()
+
+    assert note("AMD EPYC", "AMD EPYC") == ""  # the same CPU: a difference is a real one, with no excuse
+    assert "made on 'Intel Xeon', this machine is 'AMD EPYC'" in note("Intel Xeon", "AMD EPYC")
+    assert "on a CPU it does not name" in note("", "AMD EPYC")

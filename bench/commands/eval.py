@@ -83,8 +83,9 @@ def _retrain_if_missing(run: str, progress: bool) -> None:
         print(f"bench eval: the retrained run reproduces the record exactly ({done.seconds:.0f} s); "
               f"checkpoint {done.checkpoint}", file=sys.stderr)
     else:
-        print(f"bench eval: warning: the retrained run does NOT reproduce the record ({done.difference}); "
-              f"evaluating the retrained checkpoint {done.checkpoint}", file=sys.stderr)
+        why = done.cpu_note()
+        print(f"bench eval: warning: the retrained run does NOT reproduce the record ({done.difference})"
+              + (f"; {why}" if why else "") + f"; evaluating the retrained checkpoint {done.checkpoint}", file=sys.stderr)
 
 
 def _refuse_multitask(run: str) -> None:
