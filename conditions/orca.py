@@ -90,14 +90,9 @@ class OrcaCondition(Condition):
         text = inputs.text
         self.text = [text]  # frozen, owned by the SD encoder: kept out of this module's state_dict
         d = text.hidden_size
+        config.validate()  # also when built without a resolved run (tests, notebooks)
         n_t = config.n_task_tokens if config.use_task_prompt else 0
         n_v = config.n_visual_tokens if config.use_visual_prompt else 0
-        if n_t + n_v == 0:
-            raise UserError(f"condition {config.name!r} has neither a task nor a visual prompt",
-                            "set use_task_prompt=true or use_visual_prompt=true (or use the null condition)")
-        if 2 + n_t + n_v > text.max_length:
-            raise UserError(f"{n_t} task + {n_v} visual tokens do not fit CLIP's {text.max_length} positions",
-                            f"use at most {text.max_length - 2} tokens in all")
         self.n_task, self.n_visual = n_t, n_v
         ids = text.token_ids("")  # bos, eos, eos...
         with torch.no_grad():
