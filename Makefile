@@ -36,10 +36,13 @@ $(STAMP): pyproject.toml constraints.txt scripts/ensure_gl.sh scripts/ensure_lib
 libero: setup
 	bash scripts/ensure_libero.sh $(PY)
 
+# Test files are shared out to TEST_JOBS workers (pytest-xdist; a file's tests stay in one worker, so its
+# module fixtures are built once); TEST_JOBS=0 runs them in this process.
+TEST_JOBS ?= $(shell n=$$(nproc); echo $$(( n < 4 ? n : 4 )))
 test: setup
 	@bash scripts/ensure_latex.sh
 	@bash scripts/ensure_chromium.sh
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q tests -n $(TEST_JOBS) --dist loadfile
 
 test-fast: setup
 	$(PY) -m pytest -q tests -m "not slow"

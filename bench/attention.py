@@ -318,10 +318,12 @@ def checkpoint_for(run: str | Path) -> Path:
 
 
 def load_run(task: str | None, method: str | None, seed: int = 0, profile: str = "tiny",
-             overrides: dict | None = None, run: str | None = None, notes: list[str] | None = None):
+             overrides: dict | None = None, run: str | None = None, notes: list[str] | None = None,
+             episode: int | None = None):
     """(config, demos, encoder, condition) of a run: from its checkpoint (``bench.runner`` layout: task,
     method, seed, profile, overrides, and the trained state under ``agent`` with ``condition.`` keys), or
-    freshly built from names (tiny models by default; a learnable condition is then untrained)."""
+    freshly built from names (tiny models by default; a learnable condition is then untrained).
+    ``episode``, when given, is checked against the demos before any model is built."""
     from bench.build import build_condition, build_encoder, resolve_run
     from bench.cache import cache_root
     from bench.frames import demo_frames
@@ -346,6 +348,8 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
         raise_user(f"method {cfg.method.name!r} has no condition, so its encoder has no cross-attention to show",
                    "choose an SD-based method: scr, text-simple, coop, tadp, orca, ...")
     demos = run_demos(cfg)  # the run's own demonstrations (profile.demo_source)
+    if episode is not None and not 0 <= episode < len(demos.episodes):
+        raise_user(f"episode {episode} of {len(demos.episodes)} demos", f"use --episode 0..{len(demos.episodes) - 1}")
     encoder = build_encoder(cfg)
     if not hasattr(encoder, "unet"):
         raise_user(f"encoder {cfg.encoder.name!r} has no U-Net cross-attention to capture",
@@ -377,9 +381,8 @@ def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str
     if scores not in SCORE_KINDS:
         raise_user(f"unknown --scores {scores!r}", f"choose from {', '.join(SCORE_KINDS)}")
     notes: list[str] = []
-    cfg, demos, encoder, condition, trained = load_run(task, method, seed, profile, overrides, run, notes)
-    if not 0 <= episode < len(demos.episodes):
-        raise_user(f"episode {episode} of {len(demos.episodes)} demos", f"use --episode 0..{len(demos.episodes) - 1}")
+    cfg, demos, encoder, condition, trained = load_run(task, method, seed, profile, overrides, run, notes,
+                                                       episode=episode)
     ep = demos.episodes[episode]
     ep_frames = torch.from_numpy(demo_frames(cfg.task, DemoSet(demos.task, [ep], demos.meta), cfg.profile.image_size))
     times = choose_times(len(ep_frames), columns)

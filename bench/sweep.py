@@ -260,6 +260,38 @@ class RayOptions:
     timeout_s: float = 0.0
 
 
+#: What ``ray.init(address=...)`` takes: "auto" (the cluster this machine joined), "local" (a new one here),
+#: a GCS address host:port, or a Ray Client address ray://host[:port].
+_RAY_ADDRESS = r"(auto|local|ray://(\[[0-9A-Fa-f:.]+\]|[\w.-]+)(:\d{1,5})?|(\[[0-9A-Fa-f:.]+\]|[\w.-]+):\d{1,5})"
+
+
+def check_ray_address(address: str) -> None:
+    """Refuse an address Ray would not parse before a cluster is asked for anything (Ray itself retries
+    a malformed one until its own timeout)."""
+    import re
+
+    if address and not re.fullmatch(_RAY_ADDRESS, address):
+        raise UserError(f"bad --ray-address {address!r}",
+                        "give 'auto' (the cluster this machine joined), host:port of a cluster's head "
+                        "(e.g. 10.0.0.5:6379) or ray://host:10001; leave it out to start a local cluster")
+
+
+def check_ray_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A head address nothing answers at is refused in seconds (``ray.init`` retries it for minutes)."""
+    import re
+    import socket
+
+    m = re.fullmatch(r"(?:ray://)?\[?([^\]]+?)\]?(?::(\d+))?", address)
+    if address in ("", "auto", "local") or not m:
+        return
+    host, port = m.group(1), int(m.group(2) or 10001)  # 10001: Ray Client's default port
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as e:
+        raise UserError(f"--ray-address {address!r}: nothing answers at {host}:{port} ({e.strerror or e})",
+                        "start the cluster first (`ray start --head`) or check the head's address and port") from e
+
+
 def _log_outcome(log: Callable[[str], None], i: int, n: int, o: Outcome) -> None:
     tail = f"best {o.best:.1f}" if o.best is not None else _one_line(o.error, 160)
     log(f"[{i}/{n}] {o.status:7s} {o.spec.key}  {tail}  ({o.seconds:.1f} s)")
@@ -366,7 +398,11 @@ def run_ray(runs: Sequence[RunSpec], run_fn: RunFn | None, jobs: int, options: R
     started = False
     if not ray.is_initialized():
         if options.address:
-            ray.init(address=options.address, log_to_driver=False)
+            try:
+                ray.init(address=options.address, log_to_driver=False)
+            except ConnectionError as e:  # "auto" with no cluster on this machine
+                raise UserError(f"--ray-address {options.address!r}: {_one_line(e, 200)}",
+                                "start the cluster first (`ray start --head`), or give its head's host:port") from e
         else:
             ray.init(num_cpus=max(1, jobs), include_dashboard=False, log_to_driver=False)
         started = True
@@ -495,5 +531,5 @@ def logging_overrides(tensorboard: bool = False, wandb: bool = False, wandb_proj
     return out
 
 
-__all__ = ["RunSpec", "Outcome", "Plan", "Summary", "SlurmOptions", "RayOptions", "plan", "sweep", "execute",
+__all__ = ["RunSpec", "Outcome", "Plan", "Summary", "SlurmOptions", "RayOptions", "check_ray_address", "check_ray_reachable", "plan", "sweep", "execute",
            "run_local", "run_slurm", "run_ray", "logging_overrides", "parse_list", "LAUNCHERS"]

@@ -221,6 +221,13 @@ class TadpConfig(ConditionConfig):
         if not self.init_word.strip() or len(self.init_word.split()) != 1:
             raise UserError(f"{where}: init_word={self.init_word!r} is not one word",
                             "choose a single word whose BPE is one token (default: simulation)")
+        from encoders.text import OpenClipBPE
+
+        # CLIP's BPE (SD 1.5's tokenizer has the same vocabulary); checked again on the run's own tokenizer.
+        pieces = len(OpenClipBPE().words(self.init_word))
+        if pieces != 1:
+            raise UserError(f"{where}: init_word={self.init_word!r} is {pieces} BPE tokens",
+                            "choose a word whose BPE is one token, e.g. simulation, style, scene")
         for key, least in (("batch_size", 1), ("max_frames", 1)):
             if getattr(self, key) < least:
                 raise UserError(f"{where}: {key}={getattr(self, key)}", f"use {least} or more")

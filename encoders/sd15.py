@@ -174,8 +174,11 @@ class SD15Encoder(Encoder):
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", SD15_SCALING_FACTOR))
         self._weights_id = weights_id
         self.layers = tuple(config.layers)
-        # Buffer so it follows .to(device); float64 schedule cast once to float32.
-        self.register_buffer("alphas_cumprod", scheduler.alphas_cumprod.to(torch.float32).clone(), persistent=False)
+        # Buffer so it follows .to(device); float64 schedule cast once to float32, made on the U-Net's device
+        # (a model built on the meta device for counting must not hold one CPU tensor).
+        device = next(unet.parameters()).device
+        self.register_buffer("alphas_cumprod", scheduler.alphas_cumprod.to(device=device, dtype=torch.float32).clone(),
+                             persistent=False)
         # Plain containers (not submodules): traced graphs and the stage modules they were traced from.
         self._traces = TraceCache()
         self._stages: dict[str, nn.Module] = {}

@@ -254,6 +254,7 @@ def test_registered_conditions_validate(name):
     ("tadp", {"condition.batch_size": 0}, "batch_size=0"),
     ("tadp", {"condition.lr": "nan"}, "lr=nan"),
     ("tadp", {"condition.init_word": "two words"}, "is not one word"),
+    ("tadp", {"condition.init_word": "photorealistic"}, "is 2 BPE tokens"),
 ])
 def test_bad_condition_settings_stop_when_the_run_is_resolved(method, setting, expect):
     """Found from the config alone, before any frame is rendered or any record written."""

@@ -289,6 +289,15 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
     assert not list(tmp_path.iterdir()), "nothing generated"
 
 
+def test_attention_episode_out_of_range_is_refused_before_a_model_is_built(capsys, monkeypatch):
+    import bench.build
+
+    monkeypatch.setattr(bench.build, "build_encoder", lambda *a, **k: pytest.fail("a model was built"))
+    rc = main(["attention", "--task", "relocate", "--method", "scr", "--episode", "99"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "episode 99 of 2 demos" in err and "--episode 0..1" in err and "Traceback" not in err, err
+
+
 def test_bad_files_and_flags_give_one_line(tmp_path, capsys, monkeypatch):
     cases = [
         (["run", "--task", "drawer-open", "--method", "state-oracle", "--config", str(tmp_path)], "is a folder"),

@@ -238,6 +238,44 @@ def test_cli_sweep_dry_run_and_logging_flags(tmp_path, monkeypatch, capsys):
     assert sw.logging_overrides() == {}
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:  # bound, then closed: nothing listens there afterwards
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ray_addresses_are_checked_before_any_cluster_is_asked(tmp_path, capsys, monkeypatch):
+    for good in ("auto", "local", "10.0.0.5:6379", "head-node.cluster:6379", "ray://10.0.0.5:10001", "ray://head",
+                 "[::1]:6379"):
+        sw.check_ray_address(good)
+    monkeypatch.setattr(sw, "sweep", lambda *a, **k: pytest.fail("the sweep started"))
+    cases = [(["--launcher", "ray", "--ray-address", "nonsense"], "bad --ray-address 'nonsense'"),
+             (["--launcher", "ray", "--ray-address", "ray:/host:1"], "bad --ray-address"),
+             (["--launcher", "ray", "--ray-address", "host:port"], "bad --ray-address"),
+             (["--ray-address", "auto"], "--ray-address 'auto' with --launcher local"),
+             (["--launcher", "ray", "--ray-address", f"127.0.0.1:{_free_port()}"], "nothing answers at 127.0.0.1")]
+    for extra, expect in cases:
+        assert main(["sweep", "table2", "--results-dir", str(tmp_path), *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert expect in err and "Traceback" not in err, (extra, err)
+
+
+def test_a_ray_cluster_that_refuses_the_connection_is_a_user_error(tmp_path, monkeypatch):
+    import ray
+
+    from bench.errors import UserError
+
+    def refuse(**kw):
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(ray, "init", refuse)
+    spec = sw.RunSpec("hammer", "metaworld", "state-oracle", 0, "tiny", str(tmp_path))
+    with pytest.raises(UserError, match="--ray-address 'auto': Could not find any running Ray instance"):
+        sw.run_ray([spec], None, 1, sw.RayOptions(address="auto"))
+
+
 def test_cli_sweep_errors(tmp_path, capsys):
     assert main(["sweep", "table1", "--launcher", "kubernetes", "--results-dir", str(tmp_path)]) == 2
     assert "unknown launcher 'kubernetes'" in capsys.readouterr().err

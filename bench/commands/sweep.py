@@ -67,6 +67,15 @@ def run(args) -> int:
                                ("--ray-gpus-per-run", args.ray_gpus_per_run, 0), ("--ray-timeout", args.ray_timeout, 0)):
         if not value >= least:  # before a cluster is asked for anything
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more (see `bench sweep --help`)")
+    if args.ray_address:
+        from bench.sweep import check_ray_address, check_ray_reachable
+
+        if args.launcher != "ray":
+            raise UserError(f"--ray-address {args.ray_address!r} with --launcher {args.launcher}",
+                            "add --launcher ray to run on that cluster, or drop --ray-address")
+        check_ray_address(args.ray_address)
+        if not args.dry_run:
+            check_ray_reachable(args.ray_address)
     for flag, text in (("--tasks", args.tasks), ("--methods", args.methods)):
         if text is not None and not parse_list(text):
             raise UserError(f"empty {flag}", f"name at least one, comma-separated, or leave {flag} out for the whole grid")
