@@ -45,7 +45,7 @@ test: setup
 	$(PY) -m pytest -q tests -n $(TEST_JOBS) --dist loadfile
 
 test-fast: setup
-	$(PY) -m pytest -q tests -m "not slow"
+	$(PY) -m pytest -q tests -m "not slow" -n $(TEST_JOBS) --dist loadfile
 
 # Each table target first renders what the committed records hold, runs only what is missing (existing
 # records are skipped; the sweep prints its time estimate), then renders the table again even when some
