@@ -115,6 +115,7 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
     enc = override(profile_encoder(meth.encoder, prof), meth.encoder_options, "encoder.")
     enc = override(enc, sections["encoder"], "encoder.")
+    enc.validate()
     cond = None
     if meth.condition is not None:
         if not type(enc).takes_context:
@@ -126,8 +127,10 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     elif sections["condition"]:
         raise UserError(f"method {meth.name!r} has no condition to set {sorted(sections['condition'])} on",
                         "drop the condition.* settings")
-    if int(seed) < 0:
-        raise UserError(f"bad seed {seed}", "seeds are non-negative integers")
+    from bench.profiles import MAX_SEED
+
+    if isinstance(seed, bool) or not 0 <= int(seed) <= MAX_SEED:
+        raise UserError(f"bad seed {seed}", f"seeds are integers from 0 to {MAX_SEED}")
     if check_weights and prof.model_size == "full":
         report = enc.weights_report()
         if not report.get("found"):

@@ -52,7 +52,10 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     try:
         args = build_parser().parse_args(argv)
+        from bench.environment import check_environment
         from bench.progress import quiet_while
+
+        check_environment()
 
         with quiet_while(args.global_quiet or getattr(args, "quiet", False)):  # workers inherit it (an env var)
             result = args._run(args)

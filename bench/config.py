@@ -71,10 +71,13 @@ def override(config: Any, values: Mapping[str, Any], where: str = "") -> Any:
     if not values:
         return config
     hints = typing.get_type_hints(type(config))
-    names = [f.name for f in dataclasses.fields(config) if f.init]
+    names = [f.name for f in dataclasses.fields(config) if f.init and f.name != "name"]
     changes = {}
     for key, value in values.items():
         label = f"{where}{key}"
+        if key == "name":  # what the config is found by (and records are filed under), not a setting of it
+            raise UserError(f"{label!r} cannot be set: it is the name the config is registered under",
+                            "pick another entry by its own flag instead (--profile, --method, --cond, --encoder)")
         if key not in names:
             near = close_matches(key, names)
             hint = f"did you mean {', '.join(near)}? " if near else ""

@@ -91,6 +91,9 @@ def check_source(cfg) -> None:
     """UserError, before any work, when ``cfg``'s demonstrations cannot be had."""
     source = cfg.profile.demo_source
     if source == "generated":
+        from suites.demos import load_demos
+
+        load_demos(cfg.task.name, cfg.profile.demos_for(cfg.task.suite))  # missing, unreadable or too few
         return
     if not type(cfg.encoder).uses_pixels:
         raise UserError(f"method {cfg.method.name!r} reads the simulator state, which imported CortexBench "

@@ -209,6 +209,10 @@ SUITE_FIELDS: dict[str, tuple[int, str]] = {
 }
 
 
+#: Seeds are offset and mixed into 64-bit generator seeds (episode starts, batch orders): keep them below 2**31.
+MAX_SEED = 2**31 - 1
+
+
 def check_profile(p: Profile, suites=None) -> Profile:
     from bench.errors import UserError
 
@@ -225,8 +229,16 @@ def check_profile(p: Profile, suites=None) -> Profile:
         raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
     if not isinstance(p.lr, (int, float)) or not p.lr > 0 or p.lr == float("inf"):
         raise bad("lr", p.lr, "a positive learning rate, e.g. 1e-3")
-    if not p.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in p.seeds):
-        raise bad("seeds", p.seeds, "non-negative integer seeds, e.g. 0,1,2")
+    if not p.seeds or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED for s in p.seeds) \
+            or len(set(p.seeds)) != len(p.seeds):
+        raise bad("seeds", p.seeds, f"distinct integer seeds from 0 to {MAX_SEED}, e.g. 0,1,2")
+    from bench.registry import ENCODERS
+
+    for enc, settings in p.encoder_settings.items():
+        if enc not in ENCODERS:
+            raise unknown_name(f"encoder in profile.encoder_settings (profile {p.name!r}):", enc, ENCODERS.names())
+        if not isinstance(settings, dict):
+            raise bad(f"encoder_settings[{enc!r}]", settings, 'a mapping of that encoder\'s settings, e.g. {"weights": "PATH"}')
     known = sorted(suites) if suites is not None else None
     for key, (least, rule) in SUITE_FIELDS.items():
         mapping = getattr(p, key)

@@ -23,6 +23,7 @@ through ``profile_records``.  Schema (version 1):
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -41,6 +42,17 @@ def record_path(results_dir: str | Path, profile: str, suite: str, task: str, me
     return Path(results_dir) / "runs" / profile / suite / task / method / f"seed{seed}.json"
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _evaluation_ok(ev) -> bool:
+    """What tables, figures and ``bench eval`` read from an evaluation."""
+    return (isinstance(ev, dict) and isinstance(ev.get("epoch"), int) and _finite(ev.get("mean"))
+            and isinstance(ev.get("episodes"), list)
+            and all(isinstance(e, dict) and _finite(e.get("metric")) for e in ev["episodes"]))
+
+
 def validate(record: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(record, dict):
         raise UserError(f"a record is a JSON object, not {type(record).__name__}", "delete it and rerun that run")
@@ -55,15 +67,17 @@ def validate(record: dict[str, Any]) -> dict[str, Any]:
     if record.get("status") not in ("ok", "failed"):
         problems.append("status must be 'ok' or 'failed'")
     if record.get("status") == "ok":
-        if not isinstance(record.get("best"), (int, float)):
-            problems.append("an ok record needs a numeric 'best'")
+        if not _finite(record.get("best")):
+            problems.append("an ok record needs a finite numeric 'best'")
+        if isinstance(record.get("seed"), bool):
+            problems.append("'seed' is a bool, not an integer")
         missing = [k for k in PROTOCOL_KEYS if k not in record.get("protocol", {})]
         if missing:
             problems.append(f"protocol lacks {', '.join(missing)}")
-        for ev in record.get("evaluations", []):
-            if not {"epoch", "mean", "episodes"} <= set(ev):
-                problems.append("every evaluation needs epoch, mean and episodes")
-                break
+        evaluations = record.get("evaluations", [])
+        if not isinstance(evaluations, list) or not all(_evaluation_ok(ev) for ev in evaluations):
+            problems.append("every evaluation is an object with an integer epoch, a finite mean and a list of "
+                            "episode objects, each with a finite metric")
     if record.get("status") == "failed" and "error" not in record:
         problems.append("a failed record needs 'error'")
     if problems:

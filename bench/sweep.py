@@ -187,6 +187,15 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
     return Plan(tuple(runs), tuple(skipped), tuple(unavailable), tuple(invalid))
 
 
+def startable(task: str, method: str, seed: int, profile: str, overrides: dict | None) -> None:
+    """UserError for a run that cannot start: its settings (``resolve_run``: names, values, weights) or its
+    demonstrations (missing, unreadable, fewer than the profile asks for)."""
+    from bench.build import resolve_run
+    from bench.demo_source import check_source
+
+    check_source(resolve_run(task, method, seed, profile, overrides))
+
+
 def _has_ok_record(spec: RunSpec) -> bool:
     """Whether the run's record (at its run key's path) is ok and made with what its settings resolve to
     today: the runner's own skip check (``bench.runkey.current_ok_record``)."""
@@ -446,8 +455,8 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
           log: Callable[[str], None] = print, dry_run: bool = False) -> Summary:
     """Run every missing run of ``tables``; returns the summary (also what ``bench sweep`` prints).
 
-    With the default run function each (task, method) is first checked with ``bench.build.resolve_run``,
-    so a bad setting fails before any work; an injected ``run_fn`` skips that check."""
+    With the default run function each (task, method) is first checked by ``startable`` (settings and
+    demonstrations), so a bad setting fails before any work; an injected ``run_fn`` skips that check."""
     from bench.profiles import get_profile
 
     if launcher not in LAUNCHERS:
@@ -455,9 +464,7 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     seeds = tuple(int(s) for s in (seeds if seeds is not None else get_profile(profile).seeds))
     if not seeds:
         raise UserError("no seeds", "give --seeds 0,1,2")
-    validate = None
-    if run_fn is None:
-        from bench.build import resolve_run as validate
+    validate = startable if run_fn is None else None
     t0 = time.time()
     p = plan(tables, profile, seeds, results_dir, tasks, methods, overrides, force, validate)
     names = tuple(t if isinstance(t, str) else t.name for t in tables)

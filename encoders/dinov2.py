@@ -73,6 +73,7 @@ class Dinov2EncoderConfig(EncoderConfig):
         return report_from(self, self.locate, f"hub id {self.default_id()} in the offline HF cache")
 
     def validate(self) -> None:
+        super().validate()
         if self.size not in FULL:
             raise UserError(f"unknown DINOv2 size {self.size!r}", f"choose one of {', '.join(FULL)}")
 

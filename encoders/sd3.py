@@ -9,7 +9,8 @@ several are concatenated along channels (all share the patch grid).
 Latents: the 16-channel VAE's posterior mean, ``(mean - shift_factor) * scaling_factor`` (0.0609, 1.5305), as
 SD 3's pipeline.  Noise: SD 3 is a rectified-flow model, ``x_t = (1 - s) x_0 + s eps`` with ``s = t / 1000``
 and the transformer's timestep input ``t``; the default t = 0 (clean latents, the analogue of SCR's t = 0);
-eps is one shared seeded draw, as SD 1.5's "shared" noise.
+eps is one shared seeded draw, as SD 1.5's "shared" noise, or ("per-frame", the paper profile's) seeded by each
+frame's latents, as SD 1.5's.
 
 Text: SD 3 has three text encoders.  A prompt becomes, as in diffusers' ``StableDiffusion3Pipeline``:
 CLIP-L and OpenCLIP-bigG penultimate hidden states (77 tokens each, concatenated to 768 + 1280 = 2048 and
@@ -257,8 +258,14 @@ class SD3Encoder(Encoder):
         s = int(self.config.timestep) / 1000.0
         if self.config.noise == "none" or s == 0:
             return (1.0 - s) * z
-        g = torch.Generator().manual_seed(int(self.config.noise_seed))
-        eps = torch.randn(tuple(z.shape[1:]), generator=g, dtype=torch.float32).to(z.device, z.dtype)
+        if self.config.noise == "per-frame":  # seeded by each frame's latents, as SD 1.5's per-frame noise
+            from encoders.sd15 import _frame_seed
+
+            eps = torch.stack([torch.randn(tuple(f.shape), generator=torch.Generator().manual_seed(
+                _frame_seed(self.config.noise_seed, f)), dtype=torch.float32) for f in z]).to(z.device, z.dtype)
+        else:
+            g = torch.Generator().manual_seed(int(self.config.noise_seed))
+            eps = torch.randn(tuple(z.shape[1:]), generator=g, dtype=torch.float32).to(z.device, z.dtype)
         return (1.0 - s) * z + s * eps
 
     def block_outputs(self, prepared: torch.Tensor, context: torch.Tensor) -> dict[int, torch.Tensor]:
@@ -313,7 +320,8 @@ class SD3Config(EncoderConfig):
     blocks: tuple = (-1,)
     #: Flow-matching timestep of the latents, 0..999 (s = t / 1000; module docstring).
     timestep: int = 0
-    noise: Literal["shared", "none"] = "shared"
+    #: "per-frame": eps seeded by each frame's latents (the paper profile's ``encoder_defaults``, as for SD 1.5).
+    noise: Literal["shared", "per-frame", "none"] = "shared"
     noise_seed: int = 0
     #: Resize frames to this side before the VAE (0: keep the rendered size).
     image_size: int = 0
@@ -335,8 +343,8 @@ class SD3Config(EncoderConfig):
             raise UserError("no SD 3 blocks chosen", "give block indices, e.g. -1 (the last)")
         if not 0 <= int(self.timestep) < 1000:
             raise UserError(f"timestep {self.timestep} out of range", "use 0..999")
-        if self.noise not in ("shared", "none"):
-            raise UserError(f"unknown noise mode {self.noise!r}", "use 'shared' or 'none'")
+        if self.noise not in ("shared", "per-frame", "none"):
+            raise UserError(f"unknown noise mode {self.noise!r}", "use 'shared', 'per-frame' or 'none'")
         if int(self.t5_max_length) < 1:
             raise UserError(f"t5_max_length {self.t5_max_length} < 1", "use SD 3's 256 (or any positive length)")
 

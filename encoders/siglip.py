@@ -67,6 +67,7 @@ class SiglipConfig(EncoderConfig):
         return report_from(self, self.locate, f"hub id {self.hub_id} in the offline HF cache")
 
     def validate(self) -> None:
+        super().validate()
         if self.hub_id not in FULL:
             raise UserError(f"unknown SigLIP checkpoint {self.hub_id!r}", f"choose one of {', '.join(FULL)}")
 

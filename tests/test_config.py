@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from bench.build import resolve_run
@@ -100,6 +102,46 @@ def test_out_of_range_profile_values_are_refused_at_resolve_time(key, value):
     bad = dataclasses.replace(get_profile("tiny"), **{key: value})
     with pytest.raises(UserError, match=f"profile.{key}"):
         resolve_run("hammer", "state-oracle", 0, bad)
+
+
+def test_every_method_resolves_under_every_profile():
+    """The registry contract across profiles: a profile's encoder_defaults must suit every encoder that has
+    the setting (the paper profile's per-frame noise once failed SD 3's run at resolve time)."""
+    from bench.registry import METHODS, TASKS
+
+    for method in METHODS.names():
+        task = "libero-study-1" if "libero" in method else "hammer"
+        assert TASKS.get(task)
+        for profile in PROFILES:
+            resolve_run(task, method, 0, profile, check_weights=False)
+
+
+@pytest.mark.parametrize("setting,expect", [
+    ({"encoder.name": "clip"}, "'encoder.name' cannot be set"),
+    ({"condition.name": "coop"}, "'condition.name' cannot be set"),
+    ({"profile.name": "paper"}, "'profile.name' cannot be set"),
+    ({"profile.seeds": "0,0"}, "distinct integer seeds"),
+    ({"profile.seeds": str(2**31)}, "distinct integer seeds from 0 to 2147483647"),
+    ({"encoder.image_size": "-5"}, "image_size=-5"),
+    ({"encoder.image_size": "60"}, "multiple of 8"),
+    ({"profile.encoder_settings": '{"sd16": {"weights": "x"}}'}, "did you mean 'sd15'"),
+    ({"profile.encoder_settings": '{"sd15": 5}'}, "a mapping of that encoder's settings"),
+])
+def test_identity_and_shape_settings_are_refused_at_resolve_time(setting, expect):
+    with pytest.raises(UserError, match=re.escape(expect)):
+        resolve_run("hammer", "orca", 0, "tiny", setting, check_weights=False)
+
+
+def test_seeds_are_bounded_and_named_once():
+    with pytest.raises(UserError, match="seeds are integers from 0"):
+        resolve_run("hammer", "state-oracle", 2**63 - 1, "tiny")
+    from bench.commands.run import parse_seeds
+
+    assert parse_seeds("2,0", (0,)) == [2, 0]
+    for bad, expect in (("0,,1", "comma-separated"), ("0,", "comma-separated"), ("0,0", "named twice"),
+                        ("99999999999999999999", "from 0 to")):
+        with pytest.raises(UserError, match=expect):
+            parse_seeds(bad, (0,))
 
 
 def test_per_suite_keys_must_name_a_suite():

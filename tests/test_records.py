@@ -29,10 +29,16 @@ def test_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("broken,expect", [
-    ({"best": None}, "numeric 'best'"),
+    ({"best": None}, "finite numeric 'best'"),
     ({"status": "done"}, "status"),
     ({"protocol": {"demos": 5}}, "protocol lacks"),
     ({"status": "failed"}, "needs 'error'"),
+    ({"best": float("nan")}, "finite numeric 'best'"),
+    ({"seed": True}, "'seed' is a bool"),
+    ({"evaluations": [1, 2]}, "every evaluation is an object"),
+    ({"evaluations": [{"epoch": 1, "mean": "x", "episodes": []}]}, "finite mean"),
+    ({"evaluations": [{"epoch": 1, "mean": 1.0, "episodes": [1]}]}, "episode objects"),
+    ({"evaluations": [{"epoch": 1, "mean": 1.0, "episodes": [{"metric": float("inf")}]}]}, "finite metric"),
 ])
 def test_schema_rejects_bad_records(broken, expect):
     with pytest.raises(UserError) as e:

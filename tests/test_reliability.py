@@ -278,6 +278,9 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
              (["perf", "--batch", "0"], "bad --batch 0"), (["perf", "--repeats", "0"], "bad --repeats 0"),
              (["perf", "--image-size", "-1"], "bad --image-size -1"),
              (["perf", "--device", "nonsense"], "unknown device 'nonsense'"),
+             (["demos", "--verify"], "no demonstrations to verify"),
+             (["demos", "--verify", "--task", "reacher-easy"], "no demonstrations to verify for reacher-easy"),
+             (["run", "--task", "pen", "--method", "scr", "--cond", "orca"], "--method scr with --cond/--encoder"),
              (["demos", "--verify", "--task", "pen"], "MUJOCO_GL='nonsense' is not a rendering backend"),
              (["run", "--task", "pen", "--method", "scr", "--results-dir", str(tmp_path)], "MUJOCO_GL='nonsense'")]
     for argv, expect in cases:
@@ -287,6 +290,38 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and expect in err[0] and len(err) == 2, (argv, err)
     assert not list(tmp_path.iterdir()), "nothing generated"
+
+
+def test_bad_environment_variables_are_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    results = tmp_path / "results"
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    argv = ["run", "--task", "reacher-easy", "--method", "state-oracle", "--seeds", "0", "--results-dir", str(results)]
+    for var, value, expect in (("ORCA_PROGRESS_SECONDS", "abc", "is not a number of seconds"),
+                               ("ORCA_PROGRESS_SECONDS", "-5", "is not a number of seconds"),
+                               ("ORCA_CACHE", str(a_file), "is a file, not a folder"),
+                               ("ORCA_CACHE", "", "ORCA_CACHE is set but empty"),
+                               ("ORCA_DEMOS_DIR", " ", "ORCA_DEMOS_DIR is set but empty")):
+        with monkeypatch.context() as m:
+            m.setenv(var, value)
+            rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and expect in err and "Traceback" not in err, (var, value, err)
+    assert not results.exists(), "nothing written"
+
+
+def test_missing_or_too_few_demos_are_found_before_any_run(tmp_path, capsys, monkeypatch):
+    results = tmp_path / "results"
+    run = ["run", "--task", "reacher-easy", "--method", "state-oracle", "--seeds", "0,1", "--results-dir", str(results)]
+    assert main([*run, "--set", 'profile.demos={"dmc": 50, "metaworld": 1, "adroit": 1, "libero": 1}']) == 2
+    assert "50 were asked for" in capsys.readouterr().err
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "no-demos"))
+    assert main(run) == 2
+    assert "no demonstrations at" in capsys.readouterr().err
+    rc = main(["sweep", "table1", "--tasks", "reacher-easy", "--methods", "scr", "--seeds", "0", "--results-dir", str(results)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no run of this sweep can start" in err and "no demonstrations at" in err, err
+    assert not [p for p in results.rglob("*") if p.is_file()], "no record, failed or ok, was written"
 
 
 def test_attention_episode_out_of_range_is_refused_before_a_model_is_built(capsys, monkeypatch):

@@ -170,6 +170,22 @@ def test_sd3_features_are_the_last_blocks_image_tokens(sd3):
     assert both.shape[1] == 2 * tr.inner_dim and torch.allclose(both[:, tr.inner_dim:], feats)
 
 
+def test_sd3_per_frame_noise_follows_each_frame_not_its_batch():
+    """The paper profile's encoder_defaults give SD 3 per-frame noise, as SD 1.5: each frame's eps is seeded by
+    its own latents, so a frame gets the same noise at any batch position, and two frames get different eps."""
+    enc = dataclasses.replace(ENCODERS.get("sd3"), noise="per-frame", timestep=500).build("tiny", 0)
+    z = enc.latents(enc.prepare(frames()))
+    with torch.no_grad():
+        both, swapped = enc.noisy_latents(z), enc.noisy_latents(z.flip(0))
+    torch.testing.assert_close(swapped.flip(0), both, rtol=0, atol=0)
+    eps = (both - 0.5 * z) / 0.5
+    assert not torch.allclose(eps[0], eps[1])
+    shared = dataclasses.replace(ENCODERS.get("sd3"), noise="shared", timestep=500).build("tiny", 0)
+    with torch.no_grad():
+        e2 = (shared.noisy_latents(z) - 0.5 * z) / 0.5
+    torch.testing.assert_close(e2[0], e2[1])  # shared: one draw for every frame
+
+
 def test_sd3_refuses_contexts_of_other_text_encoders(sd3):
     x = sd3.prepare(frames())
     with pytest.raises(UserError, match="fixed-prompt condition"):

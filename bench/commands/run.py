@@ -45,12 +45,17 @@ def add_device_argument(p) -> None:
 def parse_seeds(text: str | None, default: tuple) -> list[int]:
     if text is None:
         return list(default)
+    from bench.profiles import MAX_SEED
+
+    items = text.split(",")
     try:
-        seeds = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError as e:
+        seeds = [int(s) for s in items]
+    except ValueError as e:  # also an empty item: "0,,1", "0,"
         raise UserError(f"bad --seeds {text!r}", "give comma-separated integers, e.g. --seeds 0,1,2") from e
-    if not seeds or min(seeds) < 0:
-        raise UserError(f"bad --seeds {text!r}", "give non-negative integers, e.g. --seeds 0,1,2")
+    if not seeds or not all(0 <= s <= MAX_SEED for s in seeds):
+        raise UserError(f"bad --seeds {text!r}", f"give integers from 0 to {MAX_SEED}, e.g. --seeds 0,1,2")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"bad --seeds {text!r}: a seed is named twice", "name each seed once, e.g. --seeds 0,1,2")
     return seeds
 
 
@@ -94,6 +99,9 @@ def run(args) -> int:
 
     if not args.method and not args.cond and not args.encoder:
         raise UserError("no method given", "pass --method NAME (bench list methods) or --cond NAME [--encoder NAME]")
+    if args.method and (args.cond or args.encoder):
+        raise UserError(f"--method {args.method} with --cond/--encoder", "a method names its encoder and condition: "
+                        "give --method alone, or --cond NAME [--encoder NAME] without it")
     method = args.method or method_for(args.encoder, args.cond)
     get_method(method)
     profile = get_profile(args.profile)
@@ -103,6 +111,9 @@ def run(args) -> int:
     for flag, value, least in (("--video", args.video, 0), ("--eval-workers", args.eval_workers, 1)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    from bench.io import check_writable_dir
+
+    check_writable_dir(args.results_dir, "--results-dir")
     for task in tasks:  # validate every run before doing any work
         check_source(resolve_run(task, method, seeds[0], args.profile, overrides))
     failed = []
