@@ -31,6 +31,8 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         items = value
         if isinstance(value, str):
             items = [v for v in value.split(",") if v.strip() != ""]
+        elif not isinstance(value, (list, tuple)):  # a config file's scalar: one item
+            items = [value]
         inner = args[0] if args else str
         return tuple(_coerce(v, inner, key) for v in items)
     if origin is dict:
@@ -52,8 +54,8 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
                 return False
             raise ValueError(value)
         if hint is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError(value)  # a config file's true is not 1 epoch
             return int(value)
         if hint is float:
             return float(value)
@@ -108,6 +110,9 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"cannot read config file {str(path)!r}: {e}", "give a readable .json or .yaml text file") from e
+    if path.suffix not in (".json", ".yaml", ".yml"):
+        raise UserError(f"config file {str(path)!r} is not .json or .yaml", "write the settings as JSON or YAML "
+                        'sections, e.g. {"profile": {"epochs": 5}}, in a file named *.json or *.yaml')
     try:
         if path.suffix in (".yaml", ".yml"):
             import yaml
@@ -121,6 +126,9 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise UserError(f"config file {str(path)!r} must hold a mapping of sections", 'e.g. {"profile": {"epochs": 5}}')
     flat: dict[str, Any] = {}
     for section, values in data.items():
+        if "." not in str(section) and not isinstance(values, dict):
+            raise UserError(f"config file {str(path)!r}: section {section!r} is a {type(values).__name__}, not a mapping",
+                            f'write it as {{"{section}": {{"key": value}}}} (or "{section}.key": value)')
         if isinstance(values, dict):
             for k, v in values.items():
                 flat[f"{section}.{k}"] = v

@@ -98,11 +98,12 @@ def check_source(cfg) -> None:
     if not type(cfg.encoder).uses_pixels:
         raise UserError(f"method {cfg.method.name!r} reads the simulator state, which imported CortexBench "
                         "episodes store in CortexBench's layout", "train pixel methods on imported demos")
-    from suites.cortexbench import imported_path
+    from suites.cortexbench import imported_path, load_imported
 
     if not imported_path(cfg.task.name).exists():
         raise UserError(f"no imported demonstrations for {cfg.task.name!r} at {str(imported_path(cfg.task.name))!r}",
                         f"import them with `bench demos import FILE --task {cfg.task.name}`, or drop --demos imported")
+    load_imported(cfg.task.name)  # unreadable or tampered: refused before any work
 
 
 def run_demos(cfg) -> DemoSet:

@@ -53,14 +53,22 @@ def set_aside(path: str | Path, reason: str, why: str = "") -> Path:
     return target
 
 
+def require_path(path: str | Path, what: str) -> Path:
+    """``path`` as given, refusing an empty one: Path("") is the working folder, so an empty flag would
+    write there unasked."""
+    from bench.errors import UserError
+
+    if not str(path).strip():
+        raise UserError(f"{what} is empty", f"give {what} a folder path")
+    return Path(path)
+
+
 def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     """Create ``path`` if needed and write (then delete) a file in it: an unwritable results folder is
     found before a run starts, not after hours of training."""
     from bench.errors import UserError
 
-    if not str(path).strip():  # Path("") is the working folder: an empty flag would write there unasked
-        raise UserError(f"{what} is empty", f"give {what} a folder path")
-    path = Path(path)
+    path = require_path(path, what)
     blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
     if blocker is not None:
         raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is a file, not a folder",

@@ -242,22 +242,35 @@ def convert_paths(paths: Any, action_dim: int | None = None) -> dict[str, np.nda
         if missing:
             raise UserError(f"path {i} lacks {missing}", "give a CortexBench demo .pickle")
         images = _as_array(i, "images", p["images"], 4)
-        if images.dtype != np.uint8 or images.shape[-1] != 3:
+        if images.dtype != np.uint8 or images.shape[-1] != 3 or min(images.shape[:3]) < 1 or min(images.shape[1:3]) < 8:
             raise UserError(f"path {i}: images are {images.dtype} {images.shape}, expected (T, H, W, 3) uint8",
                             "give a CortexBench demo .pickle")
         actions = _as_array(i, "actions", p["actions"], 2)
         t = actions.shape[0]
+        if t == 0 or len(images) != t:
+            raise UserError(f"path {i}: {len(images)} images and {t} actions", "every step needs one image and one "
+                            "action (CortexBench's layout)")
+
+        def per_step(key: str, value, dtype) -> np.ndarray:
+            a = _as_array(i, key, value)
+            if a.size % t or a.ndim == 0 or len(a) != t:
+                raise UserError(f"path {i}: {key!r} has shape {a.shape}, not one row per each of the {t} steps",
+                                "the file is not in CortexBench's format")
+            return a.reshape(t, -1).astype(dtype)
         if action_dim is not None and actions.shape[1] != action_dim:
             raise UserError(f"path {i}: actions have {actions.shape[1]} dimensions, the task has {action_dim}",
                             "import the file under the task it was recorded on (--task)")
         row = {"images": images, "actions": actions.astype(np.float32),
                "rewards": _as_array(i, "rewards", p["rewards"]).reshape(-1).astype(np.float32),
-               "observations": _as_array(i, "observations", p["observations"]).reshape(t, -1).astype(np.float32)}
+               "observations": per_step("observations", p["observations"], np.float32)}
         infos = p.get("env_infos") or {}
+        if not isinstance(infos, dict):
+            raise UserError(f"path {i}: env_infos is a {type(infos).__name__}, not a dict",
+                            "the file is not in CortexBench's format")
         for src, dst, dtype in (("internal_state", "internal_state", np.float64), ("proprio", "proprio", np.float32),
                                 ("gripper_proprio", "proprio", np.float32)):
             if src in infos:
-                row[dst] = _as_array(i, src, infos[src]).reshape(t, -1).astype(dtype)
+                row[dst] = per_step(src, infos[src], dtype)
         for k, v in row.items():
             if not k.startswith("init_") and v.shape[0] != t:
                 raise UserError(f"path {i}: {k!r} has {v.shape[0]} steps, actions have {t}",
@@ -316,10 +329,14 @@ def load_imported(task: str) -> ImportedDemos:
     if not path.exists():
         raise UserError(f"no imported demonstrations for {task!r} at {str(path)!r}",
                         f"import them with `bench demos import FILE --task {task}`")
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
     meta_path = path.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    except Exception as e:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, JSONDecodeError
+        raise UserError(f"cannot read imported demonstrations {str(path)!r}: {type(e).__name__}: {e}",
+                        f"import them again with `bench demos import FILE --task {task}`") from e
     if meta.get("checksum") and arrays_checksum(arrays) != meta["checksum"]:
         raise UserError(f"imported demonstrations {str(path)!r} do not match their checksum",
                         f"import them again with `bench demos import FILE --task {task}`")

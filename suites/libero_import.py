@@ -53,11 +53,19 @@ def _read(path: Path, task) -> tuple[list[dict], dict]:
         if "data" not in f:
             raise UserError(f"{path} has no 'data' group", FIX)
         data = f["data"]
-        info = json.loads(data.attrs.get("problem_info", "{}") or "{}")
+        try:
+            info = json.loads(data.attrs.get("problem_info", "{}") or "{}")
+        except (TypeError, ValueError) as e:
+            raise UserError(f"{path}: data.attrs['problem_info'] is not JSON ({e})", FIX) from e
+        if not isinstance(info, dict):
+            raise UserError(f"{path}: data.attrs['problem_info'] is not a JSON object", FIX)
         said = str(info.get("language_instruction", "")).strip()
         if said != task.prompt_name:
             raise UserError(f"{path} holds {said!r}, not {task.name} ({task.prompt_name!r})",
                             "import the file under the task it was recorded on (--task)")
+        odd = [k for k in data if k.startswith("demo_") and not k[5:].isdigit()]
+        if odd:
+            raise UserError(f"{path}: group data/{odd[0]} is not named demo_<number>", FIX)
         names = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
         if not names:
             raise UserError(f"{path} holds no data/demo_<i> groups", FIX)
@@ -68,12 +76,21 @@ def _read(path: Path, task) -> tuple[list[dict], dict]:
                        if x not in g]
             if missing:
                 raise UserError(f"{path}: {k} lacks {missing}", FIX)
-            demos.append({"name": k, "actions": np.asarray(g["actions"], np.float32),
-                          "states": np.asarray(g["states"], np.float64),
+            arrays = {x: np.asarray(g[x]) for x in ("actions", "states", "obs/agentview_rgb", "obs/joint_states",
+                                                    "obs/gripper_states")}
+            t = arrays["actions"].shape[0] if arrays["actions"].ndim else 0
+            dims = {"actions": 2, "states": 2, "obs/agentview_rgb": 4, "obs/joint_states": 2, "obs/gripper_states": 2}
+            for x, nd in dims.items():  # shapes first: the environment is only built once they hold
+                a = arrays[x]
+                if a.ndim != nd or len(a) != t or t == 0 or not np.issubdtype(a.dtype, np.number):
+                    raise UserError(f"{path}: {k}/{x} is {a.dtype} {a.shape}; expected {nd} dimensions of numbers with "
+                                    f"the actions' {t} steps first", FIX)
+            demos.append({"name": k, "actions": arrays["actions"].astype(np.float32),
+                          "states": arrays["states"].astype(np.float64),
                           "rewards": np.asarray(g["rewards"], np.float32) if "rewards" in g else None,
-                          "images": np.asarray(g["obs/agentview_rgb"]),
-                          "proprio": np.concatenate([np.asarray(g["obs/joint_states"], np.float32),
-                                                     np.asarray(g["obs/gripper_states"], np.float32)], axis=1)})
+                          "images": arrays["obs/agentview_rgb"],
+                          "proprio": np.concatenate([arrays["obs/joint_states"].astype(np.float32),
+                                                     arrays["obs/gripper_states"].astype(np.float32)], axis=1)})
         return demos, {"problem_info": info, "env_args": data.attrs.get("env_args", "")}
 
 

@@ -149,6 +149,29 @@ def test_per_suite_keys_must_name_a_suite():
         resolve_run("hammer", "state-oracle", 0, "tiny", {"profile.demos": '{"metawrold": 2, "metaworld": 2}'})
 
 
+@pytest.mark.parametrize("name,text,expect", [
+    ("c.toml", "[profile]\nepochs = 5\n", "is not .json or .yaml"),
+    ("c.yaml", "profile: [1, 2]\n", "section 'profile' is a list, not a mapping"),
+    ("c.json", '{"profile": {"epochs": true}}', "bad value True for profile.epochs"),
+])
+def test_config_files_of_the_wrong_kind_or_shape_are_refused(tmp_path, name, text, expect):
+    from bench.config import load_config_file
+
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(UserError, match=re.escape(expect)):
+        resolve_run("hammer", "state-oracle", 0, "tiny", load_config_file(path))
+
+
+def test_a_scalar_in_a_config_file_is_a_one_item_list(tmp_path):
+    from bench.config import load_config_file
+
+    path = tmp_path / "c.json"
+    path.write_text('{"profile": {"seeds": 3}, "encoder.layers": "mid"}')
+    cfg = resolve_run("hammer", "scr", 0, "tiny", load_config_file(path))
+    assert cfg.profile.seeds == (3,) and cfg.encoder.layers == ("mid",)
+
+
 def test_a_config_folder_or_unreadable_file_is_one_user_error(tmp_path):
     from bench.config import load_config_file
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 
 import numpy as np
 import pytest
@@ -83,6 +84,37 @@ def test_not_a_list_of_paths_is_a_user_error():
         convert_paths(safe_load(pickle.dumps({"images": 1})))
     with pytest.raises(UserError, match="lacks"):
         convert_paths(safe_load(pickle.dumps([{"images": np.zeros((1, 2, 2, 3), np.uint8)}])))
+
+
+@pytest.mark.parametrize("change,expect", [
+    (lambda p: p.update(observations=np.zeros(7)), "'observations' has shape (7,)"),
+    (lambda p: p["env_infos"].update(internal_state=np.zeros(4)), "'internal_state' has shape (4,)"),
+    (lambda p: p.update(images=np.zeros((0, 8, 8, 3), np.uint8), actions=np.zeros((0, 2), np.float32)), "images are"),
+    (lambda p: p.update(images=np.zeros((5, 0, 0, 3), np.uint8)), "images are uint8 (5, 0, 0, 3)"),
+    (lambda p: p.update(images=np.zeros((4, 8, 8, 3), np.uint8)), "4 images and 5 actions"),
+    (lambda p: p.update(env_infos=[1, 2]), "env_infos is a list, not a dict"),
+])
+def test_malformed_paths_are_user_errors_naming_the_field(change, expect):
+    paths = _paths(n=1)
+    change(paths[0])
+    with pytest.raises(UserError, match=re.escape(expect)):
+        convert_paths(safe_load(pickle.dumps(paths)), action_dim=2)
+
+
+def test_a_corrupt_imported_file_is_refused_before_a_run(demos_dir, capsys):
+    from bench.cli import main
+
+    f = demos_dir / "x.pickle"
+    f.write_bytes(pickle.dumps(_paths(n=1, hw=64)))
+    import_pickle(f, "cheetah-run", check_env=False)
+    npz = demos_dir / "demos" / "imported" / "cheetah-run.npz"
+    npz.write_bytes(npz.read_bytes()[:100])
+    results = demos_dir / "results"
+    rc = main(["run", "--task", "cheetah-run", "--method", "scr", "--demos", "imported", "--seeds", "0",
+               "--set", 'profile.demos={"dmc": 1, "metaworld": 1, "adroit": 1, "libero": 1}', "--results-dir", str(results)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot read imported demonstrations" in err and "Traceback" not in err, err
+    assert not [p for p in results.rglob("*") if p.is_file()], "no record written"
 
 
 class _Evil:

@@ -325,3 +325,38 @@ def test_import_libero_hdf5_keeps_upright_frames_and_recomputes_states(kitchen, 
     _libero_hdf5(tmp_path / "noise.hdf5", kitchen, steps=2, images=noise)
     with pytest.raises(UserError, match="do not show"):
         import_hdf5(tmp_path / "noise.hdf5", "libero-kitchen-3")
+
+
+def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, actions=None, joints=None):
+    import json as _json
+
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = problem_info if problem_info is not None else _json.dumps(
+            {"language_instruction": prompt})
+        g = data.create_group(demo)
+        g["actions"] = actions if actions is not None else np.zeros((t, 7), np.float32)
+        g["states"] = np.zeros((t, 10))
+        g["obs/agentview_rgb"] = np.zeros((t, 8, 8, 3), np.uint8)
+        g["obs/joint_states"] = joints if joints is not None else np.zeros((t, 7))
+        g["obs/gripper_states"] = np.zeros((t, 2))
+
+
+@pytest.mark.parametrize("kw,expect", [
+    ({"problem_info": "{not json"}, "problem_info'] is not JSON"),
+    ({"demo": "demo_a"}, "data/demo_a is not named demo_<number>"),
+    ({"actions": np.zeros(5, np.float32)}, "demo_0/actions is float32 (5,)"),
+    ({"joints": np.zeros((4, 7))}, "demo_0/obs/joint_states is float64 (4, 7)"),
+])
+def test_malformed_libero_hdf5_is_refused_before_the_scene_is_built(tmp_path, kw, expect):
+    """Read and shape-checked by ``_read`` alone: no environment exists yet."""
+    from bench.registry import TASKS
+    from suites.libero_import import _read
+
+    task = TASKS.get("libero-study-1")
+    path = tmp_path / "d.hdf5"
+    _small_hdf5(path, task.prompt_name, **kw)
+    with pytest.raises(UserError, match=re.escape(expect)):
+        _read(path, task)

@@ -321,7 +321,7 @@ def test_missing_or_too_few_demos_are_found_before_any_run(tmp_path, capsys, mon
     rc = main(["sweep", "table1", "--tasks", "reacher-easy", "--methods", "scr", "--seeds", "0", "--results-dir", str(results)])
     err = capsys.readouterr().err
     assert rc == 2 and "no run of this sweep can start" in err and "no demonstrations at" in err, err
-    assert not [p for p in results.rglob("*") if p.is_file()], "no record, failed or ok, was written"
+    assert not results.exists(), "no record, failed or ok, was written"
 
 
 def test_attention_episode_out_of_range_is_refused_before_a_model_is_built(capsys, monkeypatch):

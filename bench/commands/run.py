@@ -111,11 +111,12 @@ def run(args) -> int:
     for flag, value, least in (("--video", args.video, 0), ("--eval-workers", args.eval_workers, 1)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
-    from bench.io import check_writable_dir
+    from bench.io import check_writable_dir, require_path
 
-    check_writable_dir(args.results_dir, "--results-dir")
+    require_path(args.results_dir, "--results-dir")
     for task in tasks:  # validate every run before doing any work
         check_source(resolve_run(task, method, seeds[0], args.profile, overrides))
+    check_writable_dir(args.results_dir, "--results-dir")
     failed = []
     user_errors = []
     for task in tasks:
