@@ -279,6 +279,8 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
              (["perf", "--image-size", "-1"], "bad --image-size -1"),
              (["perf", "--device", "nonsense"], "unknown device 'nonsense'"),
              (["demos", "--verify"], "no demonstrations to verify"),
+             (["attention", "--task", "hammer", "--method", "orca", "--visual-tokens", "0"], "bad --visual-tokens '0'"),
+             (["eval", "--run", "x.json", "--episodes", "1", "--video", "3"], "--video 3 with --episodes 1"),
              (["demos", "--verify", "--task", "reacher-easy"], "no demonstrations to verify for reacher-easy"),
              (["run", "--task", "pen", "--method", "scr", "--cond", "orca"], "--method scr with --cond/--encoder"),
              (["demos", "--verify", "--task", "pen"], "MUJOCO_GL='nonsense' is not a rendering backend"),

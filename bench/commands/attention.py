@@ -39,9 +39,12 @@ def _ints(text: str | None, flag: str):
     if not text:
         return None
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError as e:
         raise UserError(f"bad {flag} {text!r}", f"give comma-separated integers, e.g. {flag} 3,11") from e
+    if not values or min(values) < 1:
+        raise UserError(f"bad {flag} {text!r}", f"tokens count from 1: give e.g. {flag} 3,11")
+    return values
 
 
 def run(args) -> int:

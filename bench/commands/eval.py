@@ -113,6 +113,9 @@ def run(args) -> int:
     for flag, value, least in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1), ("--video", args.video, 0)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    if args.video and args.episodes and args.video > args.episodes:
+        raise UserError(f"--video {args.video} with --episodes {args.episodes}: videos are of evaluated episodes",
+                        f"give --video {args.episodes} or fewer, or more --episodes")
     _refuse_multitask(args.run)
     if args.retrain:
         _retrain_if_missing(args.run, progress=not args.quiet)
