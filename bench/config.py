@@ -106,15 +106,15 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise UserError(f"config file {str(path)!r} not found", "give the path of a .json or .yaml file")
     if not path.is_file():
         raise UserError(f"config file {str(path)!r} is a folder, not a file", "give the path of a .json or .yaml file")
+    if path.suffix.lower() not in (".json", ".yaml", ".yml"):
+        raise UserError(f"config file {str(path)!r} is not .json or .yaml", "write the settings as JSON or YAML "
+                        'sections, e.g. {"profile": {"epochs": 5}}, in a file named *.json or *.yaml')
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"cannot read config file {str(path)!r}: {e}", "give a readable .json or .yaml text file") from e
-    if path.suffix not in (".json", ".yaml", ".yml"):
-        raise UserError(f"config file {str(path)!r} is not .json or .yaml", "write the settings as JSON or YAML "
-                        'sections, e.g. {"profile": {"epochs": 5}}, in a file named *.json or *.yaml')
     try:
-        if path.suffix in (".yaml", ".yml"):
+        if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
             data = yaml.safe_load(text)

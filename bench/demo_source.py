@@ -88,7 +88,14 @@ def imported_demoset(spec, n: int, size: int) -> ImportedDemoSet:
 
 
 def check_source(cfg) -> None:
-    """UserError, before any work, when ``cfg``'s demonstrations cannot be had."""
+    """UserError, before any work, when ``cfg``'s demonstrations cannot be had (a multi-task run: its
+    members')."""
+    if getattr(cfg.task, "members", None):
+        import dataclasses
+
+        for spec in cfg.task.member_specs():
+            check_source(dataclasses.replace(cfg, task=spec))
+        return
     source = cfg.profile.demo_source
     if source == "generated":
         from suites.demos import load_demos
@@ -98,12 +105,12 @@ def check_source(cfg) -> None:
     if not type(cfg.encoder).uses_pixels:
         raise UserError(f"method {cfg.method.name!r} reads the simulator state, which imported CortexBench "
                         "episodes store in CortexBench's layout", "train pixel methods on imported demos")
-    from suites.cortexbench import imported_path, load_imported
+    from suites.cortexbench import imported_episodes, imported_path
 
     if not imported_path(cfg.task.name).exists():
         raise UserError(f"no imported demonstrations for {cfg.task.name!r} at {str(imported_path(cfg.task.name))!r}",
                         f"import them with `bench demos import FILE --task {cfg.task.name}`, or drop --demos imported")
-    load_imported(cfg.task.name)  # unreadable or tampered: refused before any work
+    imported_episodes(cfg.task.name)  # unreadable: refused before any work (the count check is imported_demoset's)
 
 
 def run_demos(cfg) -> DemoSet:

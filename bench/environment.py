@@ -2,19 +2,18 @@
 otherwise fail a run after its work, or quietly write into the current folder)."""
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
 from bench.errors import UserError
+from bench.progress import interval_seconds
 
-#: Variables naming a folder -> what lives there (each has a default under the repository).
+#: Variables naming a folder -> what lives there (each module that reads one has its default).
 FOLDERS = {
-    "ORCA_CACHE": "the cache of frames, features and checkpoints (default .cache/orca-bench)",
-    "ORCA_DEMOS_DIR": "the demonstrations (default data/demos)",
-    "ORCA_LIBERO_HOME": "LIBERO's assets and config (default .cache/libero)",
+    "ORCA_CACHE": "the cache of frames, features and checkpoints",
+    "ORCA_DEMOS_DIR": "the demonstrations",
+    "ORCA_LIBERO_HOME": "LIBERO's assets and config",
 }
-from bench.progress import SECONDS_ENV as PROGRESS_SECONDS  # noqa: E402 - one home for the name
 
 
 def check_environment(environ=os.environ) -> None:
@@ -26,12 +25,4 @@ def check_environment(environ=os.environ) -> None:
             raise UserError(f"{var} is set but empty", f"unset it, or set it to the folder for {what}")
         if Path(value).exists() and not Path(value).is_dir():
             raise UserError(f"{var}={value!r} is a file, not a folder", f"set it to the folder for {what}")
-    seconds = environ.get(PROGRESS_SECONDS)
-    if seconds is not None:
-        try:
-            ok = math.isfinite(float(seconds)) and float(seconds) > 0
-        except ValueError:
-            ok = False
-        if not ok:
-            raise UserError(f"{PROGRESS_SECONDS}={seconds!r} is not a number of seconds",
-                            "set it to a positive number (default 30: the gap between progress lines in a log)")
+    interval_seconds(environ)

@@ -24,6 +24,23 @@ SECONDS_ENV = "ORCA_PROGRESS_SECONDS"
 T = TypeVar("T")
 
 
+def interval_seconds(environ=os.environ) -> float:
+    """``ORCA_PROGRESS_SECONDS`` (default 30; 0: a line at every update), or a UserError naming it."""
+    import math
+
+    from bench.errors import UserError
+
+    text = environ.get(SECONDS_ENV, "30")
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise UserError(f"{SECONDS_ENV}={text!r} is not a number of seconds",
+                        "set it to 0 or more (default 30: the most seconds between progress lines in a log)")
+    return value
+
+
 def quiet() -> bool:
     return os.environ.get(QUIET_ENV, "") not in ("", "0")
 
@@ -66,7 +83,7 @@ class Progress:
         self._bar = None
         self._postfix = ""
         self._t0 = self._last = time.monotonic()
-        self._interval = float(os.environ.get(SECONDS_ENV, "30"))
+        self._interval = interval_seconds()
         self._next_step = self._step_of(initial) + 1
         self._closed = False
         if self.mode == "bar":

@@ -32,7 +32,7 @@ from bench.params import counted_parameters, probe_input
 from bench.perf import frame_latency_ms
 from bench.precision import autocast, device_type
 from bench.provenance import git_commit, machine, package_versions
-from bench.records import SCHEMA_VERSION, read_record, write_record
+from bench.records import SCHEMA_VERSION, read_record, validate, write_record
 from bench.runkey import RunKey, current_ok_record, profile_label, record_is_current  # noqa: F401 (re-exported)
 from bench.tracking import Tracker
 from bench.train import make_optimizer, train
@@ -314,6 +314,7 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
         with torch_threads(cfg.profile.torch_threads):
             record = execute(cfg, results_dir, progress=progress, video_episodes=video_episodes,
                              eval_workers=eval_workers)
+        validate(record)  # e.g. a NaN evaluation: recorded as this run's failure, not raised after the work
     except KeyboardInterrupt:
         raise
     except Exception as e:  # noqa: BLE001 - any failure inside a run is recorded, the sweep goes on

@@ -221,10 +221,10 @@ class TadpConfig(ConditionConfig):
         if not self.init_word.strip() or len(self.init_word.split()) != 1:
             raise UserError(f"{where}: init_word={self.init_word!r} is not one word",
                             "choose a single word whose BPE is one token (default: simulation)")
-        from encoders.text import OpenClipBPE
+        from encoders.text import shared_open_clip_bpe
 
         # CLIP's BPE (SD 1.5's tokenizer has the same vocabulary); checked again on the run's own tokenizer.
-        pieces = len(OpenClipBPE().words(self.init_word))
+        pieces = len(shared_open_clip_bpe().words(self.init_word))
         if pieces != 1:
             raise UserError(f"{where}: init_word={self.init_word!r} is {pieces} BPE tokens",
                             "choose a word whose BPE is one token, e.g. simulation, style, scene")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import contextvars
+import hashlib
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -203,3 +204,26 @@ def locate_file(config, default_id: str, names: tuple[str, ...]) -> Path:
         f"download {default_id} ({names[-1]}) and set {config.weights_env_var()}=/path/to/it "
         f"or --set encoder.weights=/path/to/it; or use --profile tiny",
     )
+
+
+def _frame_seed(noise_seed: int, latent: torch.Tensor) -> int:
+    h = hashlib.blake2b(latent.detach().to("cpu", torch.float32).contiguous().numpy().tobytes(), digest_size=8,
+                        key=str(int(noise_seed)).encode())
+    return int.from_bytes(h.digest(), "little") & ((1 << 63) - 1)
+
+
+def seeded_noise(latents: torch.Tensor, mode: str, seed: int) -> torch.Tensor:
+    """The deterministic eps of diffusion encoders' features (SD 1.5, SD 3): "none" zeros, "shared" one
+    draw from ``seed`` for every frame, "per-frame" a draw seeded by (``seed``, the frame's latent bytes),
+    so a frame gets the same noise at any batch position.  Meta tensors (``bench params``) get zeros."""
+    if mode == "none" or latents.device.type == "meta":
+        return torch.zeros_like(latents)
+    if mode == "shared":
+        g = torch.Generator().manual_seed(int(seed))
+        eps = torch.randn(tuple(latents.shape[1:]), generator=g, dtype=torch.float32)
+        return eps.to(latents.device, latents.dtype).expand_as(latents)
+    eps = []
+    for z in latents:
+        g = torch.Generator().manual_seed(_frame_seed(seed, z))
+        eps.append(torch.randn(z.shape, generator=g, dtype=torch.float32))
+    return torch.stack(eps).to(latents.device, latents.dtype)

@@ -66,13 +66,10 @@ class EncoderConfig:
         if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 0 or size % 8):
             raise UserError(f"{where}: image_size={size!r}", "give 0 (the frames as rendered) or a positive multiple "
                                                              "of 8 (the VAE's downsampling), e.g. 64")
-        resize, crop = getattr(self, "resize", None), getattr(self, "crop", None)
-        for key, value in (("resize", resize), ("crop", crop)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise UserError(f"{where}: {key}={value!r}", f"give a positive {key} in pixels, e.g. 224")
-        if resize is not None and crop is not None and crop > resize:
-            raise UserError(f"{where}: crop={crop} is larger than resize={resize}",
-                            "crop at most the resized side (eai-vc: resize 256, crop 224)")
+        for key in ("resize", "crop"):  # 0: keep the size / skip the crop (encoders._common.pixels)
+            value = getattr(self, key, None)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise UserError(f"{where}: {key}={value!r}", f"give 0 or a side in pixels, e.g. {key}=224")
 
     def pick_weights(self, model_size: str, seed: int) -> tuple[Any, str]:
         """-> (parts for ``wrap``, weights id).  Random weights are drawn under ``seeded(seed)`` and named

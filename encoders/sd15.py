@@ -35,7 +35,6 @@ VAE's own small std on top of eps), times ``scaling_factor`` (0.18215).
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -46,7 +45,7 @@ from torch import nn
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import config_digest, locate_folder, report_from
+from encoders._common import config_digest, locate_folder, report_from, seeded_noise
 from encoders.base import Encoder, EncoderConfig, seeded
 from encoders.tracing import TraceCache, TraceGate
 
@@ -136,12 +135,6 @@ def capture_blocks(unet, layers: tuple, run, stop_early: bool = True) -> dict[st
     return {n: captured[n] for n in layers}
 
 
-def _frame_seed(noise_seed: int, latent: torch.Tensor) -> int:
-    h = hashlib.blake2b(latent.detach().to("cpu", torch.float32).contiguous().numpy().tobytes(), digest_size=8,
-                        key=str(int(noise_seed)).encode())
-    return int.from_bytes(h.digest(), "little") & ((1 << 63) - 1)
-
-
 def merge_block_maps(maps: dict[str, torch.Tensor]) -> torch.Tensor:
     """Block maps resized to the largest one's grid and concatenated along channels."""
     hw = max((m.shape[-2:] for m in maps.values()), key=lambda s: s[0] * s[1])
@@ -211,17 +204,7 @@ class SD15Encoder(Encoder):
     # -- noise -----------------------------------------------------------------------------------------
     def noise(self, latents: torch.Tensor) -> torch.Tensor:
         """eps for ``latents`` (see the module docstring: shared, per-frame or none)."""
-        if self.config.noise == "none" or latents.device.type == "meta":  # meta: shapes only (bench params)
-            return torch.zeros_like(latents)
-        if self.config.noise == "shared":
-            g = torch.Generator().manual_seed(int(self.config.noise_seed))
-            eps = torch.randn(tuple(latents.shape[1:]), generator=g, dtype=torch.float32)
-            return eps.to(latents.device, latents.dtype).expand_as(latents)
-        eps = []
-        for z in latents:
-            g = torch.Generator().manual_seed(_frame_seed(self.config.noise_seed, z))
-            eps.append(torch.randn(z.shape, generator=g, dtype=torch.float32))
-        return torch.stack(eps).to(latents.device, latents.dtype)
+        return seeded_noise(latents, self.config.noise, self.config.noise_seed)
 
     def noisy_latents(self, latents: torch.Tensor) -> torch.Tensor:
         """z_t in float32 whatever the latents' dtype: in bf16, 1 - abar_0 (8.5e-4) rounds to 0 or 2^-8, which

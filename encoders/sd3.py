@@ -41,7 +41,7 @@ from torch import nn
 
 from bench.errors import UserError
 from bench.registry import ENCODERS
-from encoders._common import config_digest, locate_folder, report_from
+from encoders._common import config_digest, locate_folder, report_from, seeded_noise
 from encoders.base import Encoder, EncoderConfig
 
 DEFAULT_HUB_ID = "stabilityai/stable-diffusion-3-medium-diffusers"
@@ -258,15 +258,7 @@ class SD3Encoder(Encoder):
         s = int(self.config.timestep) / 1000.0
         if self.config.noise == "none" or s == 0:
             return (1.0 - s) * z
-        if self.config.noise == "per-frame":  # seeded by each frame's latents, as SD 1.5's per-frame noise
-            from encoders.sd15 import _frame_seed
-
-            eps = torch.stack([torch.randn(tuple(f.shape), generator=torch.Generator().manual_seed(
-                _frame_seed(self.config.noise_seed, f)), dtype=torch.float32) for f in z]).to(z.device, z.dtype)
-        else:
-            g = torch.Generator().manual_seed(int(self.config.noise_seed))
-            eps = torch.randn(tuple(z.shape[1:]), generator=g, dtype=torch.float32).to(z.device, z.dtype)
-        return (1.0 - s) * z + s * eps
+        return (1.0 - s) * z + s * seeded_noise(z, self.config.noise, self.config.noise_seed)
 
     def block_outputs(self, prepared: torch.Tensor, context: torch.Tensor) -> dict[int, torch.Tensor]:
         """{block index: (B, inner_dim, h/p, w/p)} image-token hidden states after each chosen block."""

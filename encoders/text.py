@@ -10,6 +10,8 @@ Tokenization uses CLIP's BPE.  With real weights the tokenizer comes from the we
 """
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 
 import torch
@@ -34,6 +36,12 @@ class OpenClipBPE:
 
     def decode(self, ids: list[int]) -> str:
         return self._tok.decode(ids)
+
+
+@functools.lru_cache(maxsize=1)
+def shared_open_clip_bpe() -> OpenClipBPE:
+    """One per process: building the BPE reads open_clip's vocabulary (seconds on first import)."""
+    return OpenClipBPE()
 
 
 class HFClipBPE:

@@ -324,6 +324,18 @@ def import_pickle(file: str | Path, task: str, check_env: bool = True) -> Import
     return ImportedDemos(task, arrays, meta)
 
 
+def imported_episodes(task: str) -> int:
+    """How many episodes the imported file holds, read from its archive index and ``lengths`` alone (a
+    run's pre-check: the images are not read)."""
+    path = imported_path(task)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return len(z["lengths"])
+    except Exception as e:  # noqa: BLE001 - BadZipFile, EOFError, KeyError, ValueError, OSError
+        raise UserError(f"cannot read imported demonstrations {str(path)!r}: {type(e).__name__}: {e}",
+                        f"import them again with `bench demos import FILE --task {task}`") from e
+
+
 def load_imported(task: str) -> ImportedDemos:
     path = imported_path(task)
     if not path.exists():

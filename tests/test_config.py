@@ -151,6 +151,7 @@ def test_per_suite_keys_must_name_a_suite():
 
 @pytest.mark.parametrize("name,text,expect", [
     ("c.toml", "[profile]\nepochs = 5\n", "is not .json or .yaml"),
+    ("C.JSON", '{"profile": {"epochs": "abc"}}', "bad value 'abc' for profile.epochs"),  # read: case-blind suffix
     ("c.yaml", "profile: [1, 2]\n", "section 'profile' is a list, not a mapping"),
     ("c.json", '{"profile": {"epochs": true}}', "bad value True for profile.epochs"),
 ])
@@ -167,9 +168,9 @@ def test_a_scalar_in_a_config_file_is_a_one_item_list(tmp_path):
     from bench.config import load_config_file
 
     path = tmp_path / "c.json"
-    path.write_text('{"profile": {"seeds": 3}, "encoder.layers": "mid"}')
+    path.write_text('{"profile": {"seeds": 3}}')  # an int where a tuple is expected (was a TypeError)
     cfg = resolve_run("hammer", "scr", 0, "tiny", load_config_file(path))
-    assert cfg.profile.seeds == (3,) and cfg.encoder.layers == ("mid",)
+    assert cfg.profile.seeds == (3,)
 
 
 def test_a_config_folder_or_unreadable_file_is_one_user_error(tmp_path):

@@ -142,3 +142,17 @@ def test_bench_eval_refuses_a_multitask_record_before_any_work():
                           "--run", str(record)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
     assert "multi-task run" in out.stderr and "bench run --task libero-long-multitask" in out.stderr
+
+
+def test_a_multitask_runs_demos_are_its_members_and_are_checked_before_any_work(tmp_path, monkeypatch):
+    import bench.sweep as sw
+    from bench.build import resolve_run
+    from bench.demo_source import check_source
+    from bench.errors import UserError
+
+    check_source(resolve_run("libero-long-multitask", "orca", 0, "tiny"))  # the committed members' demos
+    plan = sw.plan(["libero"], "tiny", (0,), str(tmp_path), validate=sw.startable)
+    assert not plan.invalid and len(plan.runs) == 16  # the single-task and the multi-task column alike
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path / "none"))
+    with pytest.raises(UserError, match=r"no demonstrations at .*libero-kitchen-3\.npz"):
+        check_source(resolve_run("libero-long-multitask", "orca", 0, "tiny"))

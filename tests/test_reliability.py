@@ -229,6 +229,24 @@ def test_an_unwritable_results_dir_fails_before_the_run(tmp_path, cache, monkeyp
         sw.sweep([GRID], "local", seeds=(0,), results_dir=blocker / "results", overrides=FAST, log=lambda _: None)
 
 
+def test_a_run_whose_result_is_not_finite_is_a_failed_record(tmp_path, cache, monkeypatch):
+    import math
+
+    import bench.runner
+
+    real = bench.runner.execute
+
+    def nan_result(*a, **k):  # the real run, with its evaluation's mean turned NaN (a diverged policy)
+        rec = real(*a, **k)
+        rec["evaluations"][-1]["mean"] = rec["best"] = math.nan
+        return rec
+
+    monkeypatch.setattr(bench.runner, "execute", nan_result)
+    rec = run_one(TASK, "state-oracle", 0, "tiny", FAST, tmp_path)
+    assert rec["status"] == "failed" and "finite numeric 'best'" in rec["error"]["message"]
+    assert read_record(rec["_path"])["status"] == "failed"
+
+
 def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys, monkeypatch):
     """Every command that writes a file or folder checks it first: exit 2 naming the flag, the work never starts."""
     import bench.attention
