@@ -127,10 +127,11 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     elif sections["condition"]:
         raise UserError(f"method {meth.name!r} has no condition to set {sorted(sections['condition'])} on",
                         "drop the condition.* settings")
-    from bench.profiles import MAX_SEED
+    from bench.profiles import MAX_SEED, bad_seeds
 
-    if isinstance(seed, bool) or not 0 <= int(seed) <= MAX_SEED:
-        raise UserError(f"bad seed {seed}", f"seeds are integers from 0 to {MAX_SEED}")
+    why = bad_seeds([seed if isinstance(seed, bool) else int(seed)])  # int(): numpy integers, as before
+    if why:
+        raise UserError(f"bad seed {seed!r}: {why}", f"seeds are integers from 0 to {MAX_SEED}")
     if check_weights and prof.model_size == "full":
         report = enc.weights_report()
         if not report.get("found"):

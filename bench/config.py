@@ -58,6 +58,8 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
                 raise ValueError(value)  # a config file's true is not 1 epoch
             return int(value)
         if hint is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
             return float(value)
         if hint is str:
             return str(value)

@@ -213,6 +213,17 @@ SUITE_FIELDS: dict[str, tuple[int, str]] = {
 MAX_SEED = 2**31 - 1
 
 
+def bad_seeds(seeds) -> str:
+    """'' when ``seeds`` are distinct integers from 0 to ``MAX_SEED``, else what is wrong with them."""
+    if any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+        return "seeds are integers"
+    if any(not 0 <= s <= MAX_SEED for s in seeds):
+        return f"a seed is outside 0..{MAX_SEED}"
+    if len(set(seeds)) != len(seeds):
+        return "a seed is named twice"
+    return ""
+
+
 def check_profile(p: Profile, suites=None) -> Profile:
     from bench.errors import UserError
 
@@ -229,8 +240,7 @@ def check_profile(p: Profile, suites=None) -> Profile:
         raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
     if not isinstance(p.lr, (int, float)) or not p.lr > 0 or p.lr == float("inf"):
         raise bad("lr", p.lr, "a positive learning rate, e.g. 1e-3")
-    if not p.seeds or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED for s in p.seeds) \
-            or len(set(p.seeds)) != len(p.seeds):
+    if not p.seeds or bad_seeds(p.seeds):
         raise bad("seeds", p.seeds, f"distinct integer seeds from 0 to {MAX_SEED}, e.g. 0,1,2")
     from bench.registry import ENCODERS
 

@@ -154,6 +154,7 @@ def test_per_suite_keys_must_name_a_suite():
     ("C.JSON", '{"profile": {"epochs": "abc"}}', "bad value 'abc' for profile.epochs"),  # read: case-blind suffix
     ("c.yaml", "profile: [1, 2]\n", "section 'profile' is a list, not a mapping"),
     ("c.json", '{"profile": {"epochs": true}}', "bad value True for profile.epochs"),
+    ("c.json", '{"profile": {"lr": true}}', "bad value True for profile.lr"),
 ])
 def test_config_files_of_the_wrong_kind_or_shape_are_refused(tmp_path, name, text, expect):
     from bench.config import load_config_file

@@ -45,17 +45,16 @@ def add_device_argument(p) -> None:
 def parse_seeds(text: str | None, default: tuple) -> list[int]:
     if text is None:
         return list(default)
-    from bench.profiles import MAX_SEED
+    from bench.profiles import MAX_SEED, bad_seeds
 
     items = text.split(",")
     try:
         seeds = [int(s) for s in items]
     except ValueError as e:  # also an empty item: "0,,1", "0,"
         raise UserError(f"bad --seeds {text!r}", "give comma-separated integers, e.g. --seeds 0,1,2") from e
-    if not seeds or not all(0 <= s <= MAX_SEED for s in seeds):
-        raise UserError(f"bad --seeds {text!r}", f"give integers from 0 to {MAX_SEED}, e.g. --seeds 0,1,2")
-    if len(set(seeds)) != len(seeds):
-        raise UserError(f"bad --seeds {text!r}: a seed is named twice", "name each seed once, e.g. --seeds 0,1,2")
+    if bad_seeds(seeds):
+        raise UserError(f"bad --seeds {text!r}: {bad_seeds(seeds)}",
+                        f"give distinct integers from 0 to {MAX_SEED}, e.g. --seeds 0,1,2")
     return seeds
 
 
