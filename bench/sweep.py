@@ -11,6 +11,7 @@ results_dir=..., force=...) -> record dict`` with ``status`` "ok" or "failed" (a
 """
 from __future__ import annotations
 
+import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -270,30 +271,37 @@ class RayOptions:
 
 
 #: What ``ray.init(address=...)`` takes: "auto" (the cluster this machine joined), "local" (a new one here),
-#: a GCS address host:port, or a Ray Client address ray://host[:port].
-_RAY_ADDRESS = r"(auto|local|ray://(\[[0-9A-Fa-f:.]+\]|[\w.-]+)(:\d{1,5})?|(\[[0-9A-Fa-f:.]+\]|[\w.-]+):\d{1,5})"
+#: a GCS address host:port, or a Ray Client address ray://host[:port] (port 10001 by default).
+_RAY_HEAD = re.compile(r"(?P<client>ray://)?(?:\[(?P<ip6>[0-9A-Fa-f:.]+)\]|(?P<host>[\w.-]+))(?::(?P<port>\d{1,5}))?")
 
 
-def check_ray_address(address: str) -> None:
-    """Refuse an address Ray would not parse before a cluster is asked for anything (Ray itself retries
-    a malformed one until its own timeout)."""
-    import re
-
-    if address and not re.fullmatch(_RAY_ADDRESS, address):
+def _ray_head(address: str) -> tuple[str, int] | None:
+    """(host, port) of a head address, None for "auto" / "local"; UserError for anything Ray would not parse
+    (Ray itself retries a malformed one until its own timeout)."""
+    if address in ("auto", "local"):
+        return None
+    m = _RAY_HEAD.fullmatch(address)
+    if not m or (not m["client"] and not m["port"]):  # a GCS address needs its port
         raise UserError(f"bad --ray-address {address!r}",
                         "give 'auto' (the cluster this machine joined), host:port of a cluster's head "
                         "(e.g. 10.0.0.5:6379) or ray://host:10001; leave it out to start a local cluster")
+    return m["ip6"] or m["host"], int(m["port"] or 10001)
+
+
+def check_ray_address(address: str) -> None:
+    """Refuse an address Ray would not parse, before a cluster is asked for anything."""
+    if address:
+        _ray_head(address)
 
 
 def check_ray_reachable(address: str, timeout_s: float = 5.0) -> None:
     """A head address nothing answers at is refused in seconds (``ray.init`` retries it for minutes)."""
-    import re
     import socket
 
-    m = re.fullmatch(r"(?:ray://)?\[?([^\]]+?)\]?(?::(\d+))?", address)
-    if address in ("", "auto", "local") or not m:
+    head = _ray_head(address) if address else None
+    if head is None:
         return
-    host, port = m.group(1), int(m.group(2) or 10001)  # 10001: Ray Client's default port
+    host, port = head
     try:
         socket.create_connection((host, port), timeout=timeout_s).close()
     except OSError as e:

@@ -52,8 +52,9 @@ def parse_seeds(text: str | None, default: tuple) -> list[int]:
         seeds = [int(s) for s in items]
     except ValueError as e:  # also an empty item: "0,,1", "0,"
         raise UserError(f"bad --seeds {text!r}", "give comma-separated integers, e.g. --seeds 0,1,2") from e
-    if bad_seeds(seeds):
-        raise UserError(f"bad --seeds {text!r}: {bad_seeds(seeds)}",
+    why = bad_seeds(seeds)
+    if why:
+        raise UserError(f"bad --seeds {text!r}: {why}",
                         f"give distinct integers from 0 to {MAX_SEED}, e.g. --seeds 0,1,2")
     return seeds
 
@@ -91,10 +92,10 @@ def collect_overrides(args) -> dict:
 
 
 def run(args) -> int:
-    from bench.build import get_method, method_for, resolve_run
-    from bench.demo_source import check_source
+    from bench.build import get_method, method_for
     from bench.profiles import get_profile
     from bench.runner import run_one
+    from bench.sweep import startable
 
     if not args.method and not args.cond and not args.encoder:
         raise UserError("no method given", "pass --method NAME (bench list methods) or --cond NAME [--encoder NAME]")
@@ -113,8 +114,8 @@ def run(args) -> int:
     from bench.io import check_writable_dir, require_path
 
     require_path(args.results_dir, "--results-dir")
-    for task in tasks:  # validate every run before doing any work
-        check_source(resolve_run(task, method, seeds[0], args.profile, overrides))
+    for task in tasks:  # validate every run before doing any work: what a sweep's plan checks
+        startable(task, method, seeds[0], args.profile, overrides)
     check_writable_dir(args.results_dir, "--results-dir")
     failed = []
     user_errors = []
