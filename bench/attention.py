@@ -169,13 +169,18 @@ def cross_attention(encoder, condition, frames: torch.Tensor, resolution: int | 
         if keep_scores:
             scores.append(store.aggregate(resolution, scores=True))
         modules = store.modules()
-    groups = condition.token_groups() if hasattr(condition, "token_groups") else label_groups(condition.token_labels())
+    groups = condition_groups(condition)
     return AttentionResult(torch.cat(maps), condition.token_labels(), modules,
                            torch.cat(scores) if keep_scores else None, groups)
 
 
 # -- which tokens to show --------------------------------------------------------------------------------
 SPECIAL = ("<bos>", "<eos>", "<pad>")
+
+
+def condition_groups(condition) -> dict[str, list[int]]:
+    """A condition's own token groups (ORCA's task and visual prompts), else those its labels imply."""
+    return condition.token_groups() if hasattr(condition, "token_groups") else label_groups(condition.token_labels())
 
 
 def label_groups(labels: Sequence[str]) -> dict[str, list[int]]:
@@ -195,15 +200,13 @@ def default_rows(result: AttentionResult, visual_tokens: Sequence[int] | None = 
     (averaged), visual-prompt tokens (``visual_tokens``, 1-based, or the ``n_visual`` whose maps change
     most over the frames), learned text tokens ([V]x4, [S*]), and ``words`` (default: the first content words)."""
     g, labels = result.groups, result.labels
+    check_choices(g, labels, visual_tokens, words)
     rows: list[tuple[str, list[int]]] = [("<bos>", g["bos"]), ("<eos>", g["eos"])]
     if g.get("task"):
         rows.append(("p_t", list(g["task"])))
     if g.get("visual"):
         vis = list(g["visual"])
         if visual_tokens:
-            bad = [k for k in visual_tokens if not 1 <= k <= len(vis)]
-            if bad:
-                raise_user(f"visual token(s) {bad} out of range", f"choose from 1..{len(vis)}")
             chosen = [vis[k - 1] for k in visual_tokens]
         else:  # the visual tokens whose (normalised) maps change most over the frames
             m = result.maps[:, vis]
@@ -217,14 +220,30 @@ def default_rows(result: AttentionResult, visual_tokens: Sequence[int] | None = 
         rows.append((labels[pos[0]] if len(pos) == 1 else f"{name}]x{len(pos)}", pos))
     word_pos = list(g.get("words", []))
     if words:
-        missing = [w for w in words if w not in [labels[p] for p in word_pos]]
-        if missing:
-            raise_user(f"word(s) {', '.join(missing)} not in the prompt",
-                       f"choose from: {' '.join(labels[p] for p in word_pos)}")
         rows += [(w, [next(p for p in word_pos if labels[p] == w)]) for w in words]
     else:
         rows += [(labels[p], [p]) for p in word_pos if labels[p].lower() not in STOPWORDS][:max_words]
     return rows
+
+
+def check_choices(groups: dict[str, list[int]], labels: Sequence[str], visual_tokens: Sequence[int] | None = None,
+                  words: Sequence[str] | None = None) -> None:
+    """The asked-for visual tokens and words exist in the condition's context: checked from its labels alone,
+    so ``bench attention`` refuses before capturing any map."""
+    vis = groups.get("visual") or []
+    if visual_tokens:
+        if not vis:
+            raise_user("--visual-tokens given, but the condition has no visual-prompt tokens",
+                       "drop --visual-tokens (it applies to ORCA's visual prompt)")
+        bad = [k for k in visual_tokens if not 1 <= k <= len(vis)]
+        if bad:
+            raise_user(f"visual token(s) {bad} out of range", f"choose from 1..{len(vis)}")
+    if words:
+        present = [labels[p] for p in groups.get("words", [])]
+        missing = [w for w in words if w not in present]
+        if missing:
+            raise_user(f"word(s) {', '.join(missing)} not in the prompt",
+                       f"choose from: {' '.join(present)}" if present else "this condition's prompt has no words: drop --words")
 
 
 def raise_user(problem: str, fix: str):
@@ -383,6 +402,7 @@ def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str
     notes: list[str] = []
     cfg, demos, encoder, condition, trained = load_run(task, method, seed, profile, overrides, run, notes,
                                                        episode=episode)
+    check_choices(condition_groups(condition), condition.token_labels(), visual_tokens, words)
     ep = demos.episodes[episode]
     ep_frames = torch.from_numpy(demo_frames(cfg.task, DemoSet(demos.task, [ep], demos.meta), cfg.profile.image_size))
     times = choose_times(len(ep_frames), columns)

@@ -37,13 +37,14 @@ def fig3a_frame(results_dir: str | Path = "results", profile: str = "tiny", task
                 methods: Sequence[str] = METHODS) -> pd.DataFrame:
     """One row per (task, method) with records: mean and std over seeds, the seeds' values, the difference
     to the first method (SCR) and the metric's name; in task order, tasks without any record dropped."""
-    from bench.records import iter_records
+    from bench.records import profile_records
     from bench.stats import mean_std
 
     tasks = tuple(tasks or default_tasks())
     values: dict[tuple[str, str], list[float]] = {}
     metric: dict[str, str] = {}
-    for rec in iter_records(results_dir, profile, status="ok"):
+    # profile_records, as tables read them: an unreadable record is named and skipped, copies collapse
+    for rec in profile_records(results_dir, profile, status="ok"):
         if rec["task"] in tasks and rec["method"] in methods:
             values.setdefault((rec["task"], rec["method"]), []).append(float(rec["best"]))
             metric[rec["task"]] = rec.get("metric", {}).get("name", "")

@@ -85,6 +85,10 @@ def _read(path: Path, task) -> tuple[list[dict], dict]:
                 if a.ndim != nd or len(a) != t or t == 0 or not np.issubdtype(a.dtype, np.number):
                     raise UserError(f"{path}: {k}/{x} is {a.dtype} {a.shape}; expected {nd} dimensions of numbers with "
                                     f"the actions' {t} steps first", FIX)
+            rgb = arrays["obs/agentview_rgb"]
+            if rgb.dtype != np.uint8 or rgb.shape[-1] != 3:
+                raise UserError(f"{path}: {k}/obs/agentview_rgb is {rgb.dtype} {rgb.shape}; expected uint8 RGB "
+                                "frames (T, H, W, 3)", FIX)
             demos.append({"name": k, "actions": arrays["actions"].astype(np.float32),
                           "states": arrays["states"].astype(np.float64),
                           "rewards": np.asarray(g["rewards"], np.float32) if "rewards" in g else None,
@@ -120,8 +124,6 @@ def import_hdf5(file: str | Path, task_name: str):
             if d["states"].shape != (t, 1 + env.model.nq + env.model.nv):
                 raise UserError(f"{file}: {d['name']} states are {d['states'].shape}, this model needs "
                                 f"({t}, {1 + env.model.nq + env.model.nv})", FIX)
-            if d["images"].dtype != np.uint8 or d["images"].ndim != 4 or len(d["images"]) != t:
-                raise UserError(f"{file}: {d['name']} agentview_rgb is {d['images'].dtype} {d['images'].shape}", FIX)
             env.reset(0)  # the scene's fixtures; each stored state then sets every joint
             obs = []
             for s in d["states"]:

@@ -146,3 +146,20 @@ def test_command_without_a_run_builds_tiny_models(tmp_path):
     assert main(["attention", "--task", "button-press-topdown", "--method", "text-caption", "--columns", "2",
                  "--words", "button,press", "--out", str(out)]) == 0
     assert out.exists()
+
+
+@pytest.mark.parametrize("method,option,problem", [
+    ("text-caption", {"words": ["nosuchword"]}, "not in the prompt"),
+    ("coop", {"visual_tokens": [1]}, "no visual-prompt tokens"),
+    ("orca", {"visual_tokens": [99]}, "out of range"),
+])
+def test_figure_choices_are_refused_before_any_map_is_captured(method, option, problem, tmp_path, monkeypatch):
+    import bench.attention as attention
+
+    def no_capture(*a, **k):
+        raise AssertionError("maps were captured before the choice was checked")
+
+    monkeypatch.setattr(attention, "cross_attention", no_capture)
+    with pytest.raises(UserError, match=problem):
+        attention.run_figure("button-press-topdown", method, out=tmp_path / "a.png", **option)
+    assert not (tmp_path / "a.png").exists()

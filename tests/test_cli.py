@@ -22,6 +22,7 @@ def bench(*args, cwd=None):
     (["list", "thing"], "unknown list kind"),
     (["expert", "train", "--task", "walker-stand"], "give the task SAC settings first"),
     (["expert", "train", "--task", "hammer"], "have no RL expert"),
+    (["expert", "list", "--task", "hamer"], "unknown task 'hamer'"),
     (["nonsense"], "invalid choice"),
     (["probe", "--rows", "siglp"], "unknown --rows 'siglp'"),
 ])
@@ -31,6 +32,13 @@ def test_bad_input_is_one_clear_line(args, expect):
     assert expect in out.stderr
     assert "Traceback" not in out.stderr
     assert out.stderr.startswith("bench: error:")
+
+
+def test_expert_list_shows_the_asked_for_tasks():
+    out = bench("expert", "list", "--task", "walker-stand,hammer")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == ["walker-stand   no RL expert: its demos come from mppi",
+                                       "hammer         no RL expert: its demos come from metaworld-scripted"]
 
 
 def test_list_shows_every_registry():

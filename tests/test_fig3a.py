@@ -84,3 +84,14 @@ def test_without_scr_records_the_command_says_what_to_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "null condition" in err and "bench sweep table1 --methods scr,text-simple,text-caption" in err
     assert main(["figure", "fig9"]) == 2
+
+
+def test_an_unreadable_record_is_named_and_skipped_as_tables_do(results, capsys):
+    from bench.fig3a import fig3a_frame
+
+    broken = record_path(results, "tiny", "dmc", "reacher-easy", "scr", 7)
+    broken.write_text("{not json")
+    f = fig3a_frame(results, "tiny").set_index(["task", "method"])
+    assert f.loc[("reacher-easy", "scr"), "values"] == [10.0, 20.0, 30.0]
+    err = capsys.readouterr().err
+    assert "skipping an unreadable record" in err and str(broken) in err

@@ -327,7 +327,7 @@ def test_import_libero_hdf5_keeps_upright_frames_and_recomputes_states(kitchen, 
         import_hdf5(tmp_path / "noise.hdf5", "libero-kitchen-3")
 
 
-def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, actions=None, joints=None):
+def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, actions=None, joints=None, rgb=None):
     import json as _json
 
     import h5py
@@ -339,7 +339,7 @@ def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, 
         g = data.create_group(demo)
         g["actions"] = actions if actions is not None else np.zeros((t, 7), np.float32)
         g["states"] = np.zeros((t, 10))
-        g["obs/agentview_rgb"] = np.zeros((t, 8, 8, 3), np.uint8)
+        g["obs/agentview_rgb"] = rgb if rgb is not None else np.zeros((t, 8, 8, 3), np.uint8)
         g["obs/joint_states"] = joints if joints is not None else np.zeros((t, 7))
         g["obs/gripper_states"] = np.zeros((t, 2))
 
@@ -349,6 +349,8 @@ def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, 
     ({"demo": "demo_a"}, "data/demo_a is not named demo_<number>"),
     ({"actions": np.zeros(5, np.float32)}, "demo_0/actions is float32 (5,)"),
     ({"joints": np.zeros((4, 7))}, "demo_0/obs/joint_states is float64 (4, 7)"),
+    ({"rgb": np.zeros((5, 8, 8, 3), np.float32)}, "demo_0/obs/agentview_rgb is float32 (5, 8, 8, 3); expected uint8"),
+    ({"rgb": np.zeros((5, 8, 8, 4), np.uint8)}, "demo_0/obs/agentview_rgb is uint8 (5, 8, 8, 4)"),
 ])
 def test_malformed_libero_hdf5_is_refused_before_the_scene_is_built(tmp_path, kw, expect):
     """Read and shape-checked by ``_read`` alone: no environment exists yet."""

@@ -37,7 +37,17 @@ def run(args) -> int:
     from suites.sac import expert_dir, train_sac, training_settings, write_expert
 
     sac = _sac_tasks()
+    names = [n for t in (args.task or []) for n in t.split(",") if n]
+    specs = [TASKS.get(n) for n in names]  # an unknown name is refused here, before any work
     if args.action == "list":
+        if specs:  # the asked-for tasks, with what makes their demos when it is not an RL expert
+            for s in specs:
+                if s.expert.get("kind") == "sac":
+                    state = "trained" if (expert_dir(s.name) / CARD).is_file() else "missing"
+                    print(f"{s.name:14s} {state}  {training_settings(s.expert)}")
+                else:
+                    print(f"{s.name:14s} no RL expert: its demos come from {s.expert.get('kind', 'its expert')}")
+            return 0
         if not sac:
             print("no task names an RL expert: every DMC task's demos come from MPPI (measured better for "
                   "behaviour cloning at the small budget, README); `sac={...}` in a task's entry of "
@@ -46,13 +56,11 @@ def run(args) -> int:
             state = "trained" if (expert_dir(s.name) / CARD).is_file() else "missing"
             print(f"{s.name:14s} {state}  {training_settings(s.expert)}")
         return 0
-    names = [n for t in (args.task or []) for n in t.split(",") if n]
     if not names:
         raise UserError("bench expert train needs --task",
                         f"one of {', '.join(s.name for s in sac)}" if sac else
                         "no task has an RL expert yet: give one SAC settings first (`sac={\"steps\": 100_000}` in its "
                         "entry of suites/dmc.py), then --task NAME")
-    specs = [TASKS.get(n) for n in names]
     wrong = [s.name for s in specs if s.expert.get("kind") != "sac"]
     if wrong:
         raise UserError(f"tasks {wrong} have no RL expert (their expert is a planner or a scripted policy)",

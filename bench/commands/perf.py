@@ -23,6 +23,22 @@ def add_parser(sub):
     return p
 
 
+def check_encoders(names) -> None:
+    """``--encoders`` names registered pixel encoders that run without a condition (SD 1.5 has its own rows)."""
+    from bench.registry import ENCODERS
+
+    if not names:
+        raise UserError("--encoders names no encoder", "give a comma list, e.g. --encoders vc1,clip")
+    for name in names:
+        cfg = ENCODERS.get(name)  # an unknown name: one error listing the registered ones
+        if not cfg.uses_pixels:
+            raise UserError(f"encoder {name!r} reads the true state, not frames: it has no per-frame latency",
+                            "drop it from --encoders")
+        if cfg.takes_context:
+            raise UserError(f"encoder {name!r} needs a condition's context, which --encoders does not give",
+                            "drop it: the SD 1.5 rows (scr, vae encoder, unet, orca) are timed unless --no-sd")
+
+
 def run(args) -> int:
     import sys
 
@@ -46,7 +62,8 @@ def run(args) -> int:
     if args.device == "cpu" and args.dtype != "float32":
         raise UserError(f"{args.dtype} weights on the CPU are not a meaningful latency",
                         "use --dtype float32 on the CPU; --precision bf16 for bf16 autocast")
-    encoders = tuple(e.strip() for e in args.encoders.split(",")) if args.encoders else DEFAULT_ENCODERS
+    encoders = tuple(e.strip() for e in args.encoders.split(",") if e.strip()) if args.encoders else DEFAULT_ENCODERS
+    check_encoders(encoders)
     if args.json:
         from bench.io import check_writable_file
 
