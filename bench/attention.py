@@ -325,6 +325,10 @@ def shown_maps(result: AttentionResult, rows: list[tuple[str, list[int]]], kind:
 
 
 # -- a figure for a run (what `bench attention` calls) ---------------------------------------------------
+#: Where a figure goes without ``out``: relative to the current folder, as ``results/`` is for a run.
+DEFAULT_FOLDER = Path("results") / "figures" / "attention"
+
+
 def checkpoint_for(run: str | Path) -> Path:
     """A checkpoint path from ``--run``: the checkpoint itself, or the record JSON of the run."""
     from bench.runkey import checkpoint_for as key_checkpoint
@@ -366,13 +370,13 @@ def load_run(task: str | None, method: str | None, seed: int = 0, profile: str =
     if cfg.condition is None:
         raise_user(f"method {cfg.method.name!r} has no condition, so its encoder has no cross-attention to show",
                    "choose an SD-based method: scr, text-simple, coop, tadp, orca, ...")
+    if not type(cfg.encoder).unet_cross_attention:  # known from the config: refused before any model is built
+        raise_user(f"encoder {cfg.encoder.name!r} has no U-Net cross-attention to capture",
+                   "choose a method on SD 1.5 (SD 3's joint attention is not captured by bench attention)")
     demos = run_demos(cfg)  # the run's own demonstrations (profile.demo_source)
     if episode is not None and not 0 <= episode < len(demos.episodes):
         raise_user(f"episode {episode} of {len(demos.episodes)} demos", f"use --episode 0..{len(demos.episodes) - 1}")
     encoder = build_encoder(cfg)
-    if not hasattr(encoder, "unet"):
-        raise_user(f"encoder {cfg.encoder.name!r} has no U-Net cross-attention to capture",
-                   "choose a method on SD 1.5 (SD 3's joint attention is not captured by bench attention)")
 
     def all_frames() -> torch.Tensor:  # what the runner gives conditions (TADP inverts on these)
         return torch.from_numpy(demo_frames(cfg.task, demos, cfg.profile.image_size))
@@ -411,7 +415,7 @@ def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str
     result, rows = shown_maps(result, default_rows(result, visual_tokens=visual_tokens, words=words), scores)
     if out is None:
         suffix = "" if scores == "softmax" else f"-{scores}"
-        out = Path("results") / "figures" / "attention" / \
+        out = DEFAULT_FOLDER / \
             f"{cfg.profile.name}-{cfg.task.name}-{cfg.method.name}-seed{cfg.seed}{suffix}.png"
     untrained = not trained and not condition.static
     title = f"{cfg.task.name} / {cfg.method.label or cfg.method.name} ({cfg.profile.name}, seed {cfg.seed}" + \

@@ -98,10 +98,6 @@ def method_for(encoder: str | None, condition: str | None) -> str:
     return f"{encoder}+{condition or 'none'}"
 
 
-#: Encoder settings only a profile that loads full-size models reads (where the weights come from).
-LOADING_ONLY = ("weights", "hub_id")
-
-
 def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tiny",
                 overrides: dict[str, Any] | None = None, check_weights: bool = True) -> RunConfig:
     """Names + ``section.key`` overrides -> a typed RunConfig; UserError for anything invalid.
@@ -117,6 +113,8 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     if spec.suite not in prof.demos or spec.suite not in prof.eval_episodes:
         raise UserError(f"profile {prof.name!r} sets no demos/eval_episodes for suite {spec.suite!r}",
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
+    from bench.profiles import LOADING_ONLY
+
     ignored = sorted(set(sections["encoder"]) & set(LOADING_ONLY)) if prof.model_size == "tiny" else []
     if ignored:  # tiny builds seeded random weights: these would only change the run's label
         raise UserError(f"encoder.{ignored[0]} is not read by profile {prof.name!r}, which builds tiny models "

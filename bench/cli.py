@@ -66,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bench: interrupted; finished runs are kept, a rerun resumes the rest", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `bench list | head`: the reader left; say nothing more, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so the interpreter's final flush cannot raise again
+        return 141
 
 
 if __name__ == "__main__":

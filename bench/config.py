@@ -123,7 +123,10 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         else:
             data = json.loads(text)
     except Exception as e:  # noqa: BLE001 - any parse error is the user's file
-        raise UserError(f"config file {str(path)!r} does not parse: {e}", "fix its syntax") from e
+        mark = getattr(e, "problem_mark", None)  # YAML's errors span lines: the problem and where, in one
+        why = f"{getattr(e, 'problem', None) or e} at line {mark.line + 1}, column {mark.column + 1}" if mark else \
+            " ".join(str(e).split())
+        raise UserError(f"config file {str(path)!r} does not parse: {why}", "fix its syntax") from e
     if not isinstance(data, dict):
         raise UserError(f"config file {str(path)!r} must hold a mapping of sections", 'e.g. {"profile": {"epochs": 5}}')
     flat: dict[str, Any] = {}
@@ -131,11 +134,12 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         if "." not in str(section) and not isinstance(values, dict):
             raise UserError(f"config file {str(path)!r}: section {section!r} is a {type(values).__name__}, not a mapping",
                             f'write it as {{"{section}": {{"key": value}}}} (or "{section}.key": value)')
-        if isinstance(values, dict):
-            for k, v in values.items():
-                flat[f"{section}.{k}"] = v
-        else:
-            flat[str(section)] = values
+        dotted = "." in str(section)
+        pairs = [(str(section), values)] if dotted else [(f"{section}.{k}", v) for k, v in values.items()]
+        for key, value in pairs:  # "profile.demos": {...} is one setting whose value is a mapping
+            if key in flat:
+                raise UserError(f"config file {str(path)!r} sets {key!r} twice", "keep one of the two")
+            flat[key] = value
     return flat
 
 

@@ -84,13 +84,17 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     return path
 
 
-def check_writable_file(path: str | Path, what: str = "file") -> Path:
-    """An output file's folder is writable and the path is not a folder: checked before the work that makes it."""
+def check_writable_file(path: str | Path, what: str = "file", suffix: str = "") -> Path:
+    """An output file's folder is writable and the path is not a folder (nor ends in a separator, which
+    ``Path`` would drop), with ``suffix`` when given: checked before the work that makes it."""
     from bench.errors import UserError
 
+    raw = os.fspath(path)
     path = Path(path)
-    if path.is_dir() or str(path).endswith(("/", os.sep)):
-        raise UserError(f"{what} {str(path)!r} is a folder, not a file", "give the path of the file to write")
+    if path.is_dir() or raw.endswith(("/", os.sep)):
+        raise UserError(f"{what} {raw!r} is a folder, not a file", "give the path of the file to write")
+    if suffix and path.suffix.lower() != suffix:
+        raise UserError(f"{what} {raw!r} does not end in {suffix}", f"give a {suffix} path: the file written is one")
     check_writable_dir(path.parent, f"{what}'s folder")
     return path
 

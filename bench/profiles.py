@@ -209,6 +209,16 @@ SUITE_FIELDS: dict[str, tuple[int, str]] = {
 }
 
 
+#: Encoder settings only a profile that loads full-size models reads (where the weights come from).
+LOADING_ONLY = ("weights", "hub_id")
+
+
+#: Profile settings no run's result depends on: the default seed list (a run has its own seed) and the
+#: evaluation workers (fixed episode groups, bench/profiles.py above).  Overriding them changes neither a
+#: run's label nor whether its record is current.
+RESULT_FREE = ("seeds", "eval_workers")
+
+
 #: Seeds are offset and mixed into 64-bit generator seeds (episode starts, batch orders): keep them below 2**31.
 MAX_SEED = 2**31 - 1
 
@@ -236,6 +246,8 @@ def check_profile(p: Profile, suites=None) -> Profile:
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise bad(key, value, rule)
+    if p.eval_seed > MAX_SEED:  # episode i starts from eval_seed + i, a simulator seed below 2**32
+        raise bad("eval_seed", p.eval_seed, f"a seed from 0 to {MAX_SEED}")
     if p.upstream_batch_size == 1:
         raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
     if not isinstance(p.lr, (int, float)) or not p.lr > 0 or p.lr == float("inf"):
@@ -249,6 +261,16 @@ def check_profile(p: Profile, suites=None) -> Profile:
             raise unknown_name(f"encoder in profile.encoder_settings (profile {p.name!r}):", enc, ENCODERS.names())
         if not isinstance(settings, dict):
             raise bad(f"encoder_settings[{enc!r}]", settings, 'a mapping of that encoder\'s settings, e.g. {"weights": "PATH"}')
+        ignored = sorted(set(settings) & set(LOADING_ONLY)) if p.model_size == "tiny" else []
+        if ignored:
+            raise bad(f"encoder_settings[{enc!r}]", settings, f"no {ignored[0]!r}: profile {p.name!r} builds tiny "
+                      "models with seeded random weights (use a profile that loads weights: small or paper)")
+    import dataclasses
+
+    fields = {f.name for e in ENCODERS for f in dataclasses.fields(e) if f.init and f.name != "name"}
+    for key in p.encoder_defaults:  # applied to every encoder that has the setting: one that none has is a typo
+        if key not in fields:
+            raise unknown_name(f"setting in profile.encoder_defaults (profile {p.name!r}):", key, sorted(fields))
     known = sorted(suites) if suites is not None else None
     for key, (least, rule) in SUITE_FIELDS.items():
         mapping = getattr(p, key)

@@ -35,6 +35,9 @@ REQUIRED = {
     "schema": int, "status": str, "task": str, "suite": str, "method": str, "seed": int, "profile": str,
     "metric": dict, "protocol": dict, "evaluations": list, "versions": dict, "git_commit": str,
 }
+#: Fields tables, reports and the runner read when a record has them: the right type or the record is unreadable.
+OPTIONAL = {"method_spec": dict, "config": dict, "overrides": dict, "train": dict, "timings": dict, "demos": dict,
+            "machine": dict, "error": dict}
 PROTOCOL_KEYS = ("demos", "epochs", "eval_every", "eval_episodes", "metric_rule", "camera", "image_size", "history")
 
 
@@ -61,6 +64,9 @@ def validate(record: dict[str, Any]) -> dict[str, Any]:
         if key not in record:
             problems.append(f"missing {key!r}")
         elif not isinstance(record[key], typ):
+            problems.append(f"{key!r} is {type(record[key]).__name__}, not {typ.__name__}")
+    for key, typ in OPTIONAL.items():
+        if record.get(key) is not None and not isinstance(record[key], typ):
             problems.append(f"{key!r} is {type(record[key]).__name__}, not {typ.__name__}")
     if record.get("schema") not in (None, SCHEMA_VERSION) and "schema" not in [p.split("'")[1] for p in problems if "'" in p]:
         problems.append(f"schema {record.get('schema')} is not {SCHEMA_VERSION}")
@@ -96,7 +102,7 @@ def read_record(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError) as e:  # ValueError: not JSON, or not UTF-8 text
         raise UserError(f"cannot read record {str(path)!r}: {e}", "delete it and rerun that run") from e
     try:
         return validate(record)
@@ -139,6 +145,10 @@ def profile_records(results_dir: str | Path, label: str, status: str | None = No
             continue
         if status is not None and rec["status"] != status:
             continue
+        misplaced = misplacement(rec, path, root)
+        if misplaced:
+            warn(f"skipping a misplaced record: {path} {misplaced}")
+            continue
         key = (rec["task"], rec["method"], rec["seed"])
         other = kept.get(key)
         if other is not None:
@@ -153,14 +163,34 @@ def profile_records(results_dir: str | Path, label: str, status: str | None = No
     return list(kept.values())
 
 
+def misplacement(record: dict[str, Any], path: Path, label_root: Path) -> str:
+    """"" when ``record`` lies where its own (profile, suite, task, method, seed) put it under ``label_root``
+    (``<results>/runs/<label>``), else what differs: a copied or edited file must not count as another run."""
+    import re
+
+    try:
+        suite, task, method = path.relative_to(label_root).parts[:3]
+    except ValueError:
+        return f"is not under {label_root}"
+    said = {"profile": (record["profile"], label_root.name), "suite": (record["suite"], suite),
+            "task": (record["task"], task), "method": (record["method"], method)}
+    own = re.fullmatch(r"seed(\d+)\.json", path.name)
+    if own:
+        said["seed"] = (record["seed"], int(own.group(1)))
+    wrong = [f"{k} {have!r} (its folder: {want!r})" for k, (have, want) in said.items() if have != want]
+    return f"says {', '.join(wrong)}" if wrong else ""
+
+
 def check_profile_label(results_dir: str | Path, label: str) -> str:
     """``label`` if it is a profile or has records under ``<results>/runs/`` (override labels such as
     ``tiny-1a2b3c4d`` exist only there); else UserError listing the labels that do."""
     from bench.errors import unknown_name
     from bench.profiles import PROFILES
 
+    import re
+
     runs = Path(results_dir) / "runs"
-    if label in PROFILES or (runs / label).is_dir():
-        return label
+    if label in PROFILES or (re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", label) and (runs / label).is_dir()):
+        return label  # a label is one folder name: "", "tiny/metaworld" or ".." would mix or escape profiles
     have = sorted({*PROFILES, *(p.name for p in runs.iterdir() if p.is_dir())} if runs.is_dir() else PROFILES)
     raise unknown_name("profile", label, have, hint=f"labels with records are the folders of {runs}")

@@ -25,7 +25,10 @@ def profile_label(cfg) -> str:
     """The profile's name, plus a hash of the overrides that change results (logging never does)."""
     from bench.io import stable_hash
 
-    changed = {k: v for k, v in cfg.overrides().items() if not k.startswith("logging.")}
+    from bench.profiles import RESULT_FREE
+
+    free = {f"profile.{k}" for k in RESULT_FREE}
+    changed = {k: v for k, v in cfg.overrides().items() if not k.startswith("logging.") and k not in free}
     return cfg.profile.name if not changed else f"{cfg.profile.name}-{stable_hash(changed, 8)}"
 
 
@@ -93,6 +96,15 @@ class RunKey:
     def video(self, episode_seed: int) -> Path:
         return self.results_dir / "videos" / self.label / self.task / self.method / f"seed{self.seed}_ep{episode_seed}.mp4"
 
+    def check_outputs(self) -> None:
+        """No file stands where this run's record, checkpoint or video folders go (``runs`` or a label folder
+        made a file): found before the run's work, not when its record is written after it."""
+        for out in (self.record, self.checkpoint, self.video(0)):
+            blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+            if blocker is not None:
+                raise UserError(f"{str(blocker)!r} is a file where run {self.name} writes its folders",
+                                f"move it away (its place is a folder under {str(self.results_dir)!r})")
+
     def matches(self, record: dict[str, Any]) -> bool:
         """Whether ``record`` is this run's (what a record at this key's path must say about itself)."""
         return (record.get("profile"), record.get("suite"), record.get("task"), record.get("method"),
@@ -112,7 +124,11 @@ def current_ok_record(path: str | Path, cfg=None) -> dict[str, Any] | None:
         record = read_record(path)
     except UserError:
         return None
-    ok = record["status"] == "ok" and (cfg is None or record_is_current(record, cfg))
+    try:  # a record copied or edited into another run's place is not that run's
+        own = RunKey.from_record_path(path).matches(record)
+    except UserError:
+        own = cfg is None  # a path outside the layout: only a caller without a run asks about one
+    ok = record["status"] == "ok" and own and (cfg is None or record_is_current(record, cfg))
     return record if ok else None
 
 
@@ -177,9 +193,9 @@ def profile_view(profile: dict[str, Any], suite: str, encoders: set[str]) -> dic
     """The part of a profile a run of ``suite`` with ``encoders`` depends on: per-suite entries of its own
     suite only and settings of its own encoders only, so adding a suite or an encoder to a profile leaves
     every other run's record current."""
-    from bench.profiles import SUITE_FIELDS
+    from bench.profiles import RESULT_FREE, SUITE_FIELDS
 
-    view = dict(profile)
+    view = {k: v for k, v in profile.items() if k not in RESULT_FREE}
     for key in SUITE_FIELDS:
         if isinstance(view.get(key), dict):
             view[key] = {s: v for s, v in view[key].items() if s == suite}

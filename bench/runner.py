@@ -303,6 +303,7 @@ def run_one(task: str, method: str, seed: int, profile: str = "tiny", overrides:
         existing["_skipped"] = True
         return existing
     check_writable_dir(results_dir, "--results-dir")
+    key.check_outputs()
     if path.exists():
         try:
             read_record(path)

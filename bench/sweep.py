@@ -491,12 +491,17 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
                        p.invalid, would_run=p.runs, dry_run=True, labels=labels)
     if p.runs:
         from bench.io import check_writable_dir
+        from bench.runkey import RunKey
 
         check_writable_dir(results_dir, "--results-dir")
+        for spec in p.runs:  # a file where a run's folders go: refused now, not after that run's work
+            RunKey.of(spec.config(), results_dir).check_outputs()
     jobs = jobs or available_cores()
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
         + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {threads_per_job(jobs)} threads"
            if launcher == "local" else ""))
+    for gap in p.unavailable + p.invalid:  # said now, not only in the summary hours later
+        log(f"  not run: {gap}")
     if p.runs:
         from bench.estimate import estimate
 

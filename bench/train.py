@@ -5,6 +5,8 @@ checkpoint at epoch e continues exactly as the uninterrupted run would have.
 """
 from __future__ import annotations
 
+import math
+
 from typing import Callable
 
 import torch
@@ -98,6 +100,9 @@ def train(agent, data: DemoTensors, optimizer, epochs: int, batch_size: int, see
         epochs_iter = track(epochs_iter, progress, unit="epoch", initial=start_epoch, total=epochs)
     for epoch in epochs_iter:
         losses.append(train_epoch(agent, data, optimizer, batch_size, seed, epoch, steps_per_epoch))
+        if not math.isfinite(losses[-1]):  # a diverged policy: the run fails (its record says so), not evaluates
+            raise FloatingPointError(f"the training loss is {losses[-1]} at epoch {epoch}: training diverged "
+                                     "(non-finite demonstrations, or a learning rate too high)")
         if after_epoch is not None:
             after_epoch(epoch, losses)
     return losses

@@ -153,7 +153,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown method(s) {unknown}: see `bench list methods`")
     suite = TASKS.get(args.task).suite
     overrides = smoke_overrides(suite, args.eval_steps, args.inversion_steps)
-    if not args.no_random_weights:
+    from bench.profiles import get_profile
+
+    if not args.no_random_weights and get_profile(args.profile).model_size == "full":  # tiny reads no weights
         overrides["encoder"] = {"weights": "random"}
     for item in args.set:
         key, _, value = item.partition("=")

@@ -70,8 +70,9 @@ class CoOpConfig(ConditionConfig):
         if not 1 <= self.n_ctx <= MAX_LENGTH - 3:
             raise UserError(f"condition {self.name!r}: n_ctx={self.n_ctx}",
                             f"learn 1 to {MAX_LENGTH - 3} context rows (paper: 4), leaving room for a word, bos and eos")
-        if not self.init_std >= 0:
-            raise UserError(f"condition {self.name!r}: init_std={self.init_std}", "use a non-negative std (CoOp: 0.02)")
+        if not (self.init_std >= 0 and self.init_std != float("inf")):
+            raise UserError(f"condition {self.name!r}: init_std={self.init_std}",
+                            "use a finite, non-negative std (CoOp: 0.02)")
 
     def build(self, inputs: ConditionInputs) -> Condition:
         return CoOpCondition(self, inputs)

@@ -38,6 +38,8 @@ class EncoderConfig:
     backbone: ClassVar[str] = ""
     #: Whether ``features`` takes a condition's context (SD does).
     takes_context: ClassVar[bool] = False
+    #: Whether the built encoder has a U-Net whose cross-attention ``bench attention`` captures (SD 1.5).
+    unet_cross_attention: ClassVar[bool] = False
     #: False for encoders that read the low-dimensional simulator state instead of frames.
     uses_pixels: ClassVar[bool] = True
     #: False for encoders trained with the policy (the tabula-rasa CNN): ``build`` leaves them trainable.
@@ -66,6 +68,12 @@ class EncoderConfig:
         if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 0 or size % 8):
             raise UserError(f"{where}: image_size={size!r}", "give 0 (the frames as rendered) or a positive multiple "
                                                              "of 8 (the VAE's downsampling), e.g. 64")
+        seed = getattr(self, "noise_seed", None)
+        if seed is not None:
+            from bench.profiles import MAX_SEED
+
+            if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+                raise UserError(f"{where}: noise_seed={seed!r}", f"give a seed from 0 to {MAX_SEED}")
         for key in ("resize", "crop"):  # 0: keep the size / skip the crop (encoders._common.pixels)
             value = getattr(self, key, None)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):

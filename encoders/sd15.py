@@ -304,6 +304,7 @@ class SD15Config(EncoderConfig):
     image_size: int = 0
     backbone: ClassVar[str] = "SD 1.5"
     takes_context: ClassVar[bool] = True
+    unet_cross_attention: ClassVar[bool] = True
     #: What ``prepare`` (the VAE) reads of this config: its latents are cached per frame under these only,
     #: so timestep / layer / noise ablations share them (bench.data.prepare_key).
     prepare_fields: ClassVar[tuple] = ("weights", "image_size")

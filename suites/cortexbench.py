@@ -226,6 +226,9 @@ def _as_array(path_i: int, key: str, value: Any, ndim: int | None = None) -> np.
     if ndim is not None and a.ndim != ndim:
         raise UserError(f"path {path_i}: {key!r} has shape {a.shape}, expected {ndim} dimensions",
                         "the file is not in CortexBench's format")
+    if a.dtype.kind in "fc" and not np.isfinite(a).all():  # a NaN action would train a NaN policy, recorded ok
+        raise UserError(f"path {path_i}: {key!r} holds NaN or infinite values",
+                        "import a file of finite demonstrations")
     return a
 
 

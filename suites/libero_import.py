@@ -85,6 +85,9 @@ def _read(path: Path, task) -> tuple[list[dict], dict]:
                 if a.ndim != nd or len(a) != t or t == 0 or not np.issubdtype(a.dtype, np.number):
                     raise UserError(f"{path}: {k}/{x} is {a.dtype} {a.shape}; expected {nd} dimensions of numbers with "
                                     f"the actions' {t} steps first", FIX)
+            bad = [x for x, a in arrays.items() if a.dtype.kind in "fc" and not np.isfinite(a).all()]
+            if bad:
+                raise UserError(f"{path}: {k}/{bad[0]} holds NaN or infinite values", FIX)
             rgb = arrays["obs/agentview_rgb"]
             if rgb.dtype != np.uint8 or rgb.shape[-1] != 3:
                 raise UserError(f"{path}: {k}/obs/agentview_rgb is {rgb.dtype} {rgb.shape}; expected uint8 RGB "

@@ -163,3 +163,12 @@ def test_figure_choices_are_refused_before_any_map_is_captured(method, option, p
     with pytest.raises(UserError, match=problem):
         attention.run_figure("button-press-topdown", method, out=tmp_path / "a.png", **option)
     assert not (tmp_path / "a.png").exists()
+
+
+def test_an_encoder_without_unet_cross_attention_is_refused_before_it_is_built(monkeypatch):
+    import bench.build
+    from bench.attention import load_run
+
+    monkeypatch.setattr(bench.build, "build_encoder", lambda *a, **k: pytest.fail("the encoder was built"))
+    with pytest.raises(UserError, match="'sd3' has no U-Net cross-attention"):
+        load_run("relocate", "sd3")

@@ -58,3 +58,14 @@ def test_run_writes_a_record(tmp_path):
     rec = json.loads(paths[0].read_text())
     assert rec["status"] == "ok" and "best" in out.stdout and rec["profile_base"] == "tiny"
     assert rec["profile"] == paths[0].parts[-5] and rec["overrides"]["profile.epochs"] == 2
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback():
+    """`bench list | head -1`: the pipe closes under the writer; it stops quietly."""
+    p = subprocess.Popen([sys.executable, "-m", "bench.cli", "list"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         bufsize=0)
+    p.stdout.read(5)
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    p.wait(timeout=60)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

@@ -126,6 +126,10 @@ def test_every_method_resolves_under_every_profile():
     ({"encoder.image_size": "60"}, "multiple of 8"),
     ({"profile.encoder_settings": '{"sd16": {"weights": "x"}}'}, "did you mean 'sd15'"),
     ({"profile.encoder_settings": '{"sd15": 5}'}, "a mapping of that encoder's settings"),
+    ({"profile.encoder_settings": '{"sd15": {"weights": "x"}}'}, "no 'weights': profile 'tiny' builds tiny models"),
+    ({"encoder.weights": "x"}, "encoder.weights is not read by profile 'tiny'"),
+    ({"profile.encoder_defaults": '{"noize": "per-frame"}'}, "'noize' -- did you mean 'noise'"),
+    ({"condition.init_std": "inf"}, "init_std=inf"),
 ])
 def test_identity_and_shape_settings_are_refused_at_resolve_time(setting, expect):
     with pytest.raises(UserError, match=re.escape(expect)):
@@ -155,6 +159,8 @@ def test_per_suite_keys_must_name_a_suite():
     ("c.yaml", "profile: [1, 2]\n", "section 'profile' is a list, not a mapping"),
     ("c.json", '{"profile": {"epochs": true}}', "bad value True for profile.epochs"),
     ("c.json", '{"profile": {"lr": true}}', "bad value True for profile.lr"),
+    ("c.json", '{"profile": {"epochs": 2}, "profile.epochs": 3}', "sets 'profile.epochs' twice"),
+    ("c.yaml", "profile: [1, 2\n", "does not parse: expected ',' or ']', but got '<stream end>' at line 2, column 1"),
 ])
 def test_config_files_of_the_wrong_kind_or_shape_are_refused(tmp_path, name, text, expect):
     from bench.config import load_config_file
@@ -172,6 +178,14 @@ def test_a_scalar_in_a_config_file_is_a_one_item_list(tmp_path):
     path.write_text('{"profile": {"seeds": 3}}')  # an int where a tuple is expected (was a TypeError)
     cfg = resolve_run("hammer", "scr", 0, "tiny", load_config_file(path))
     assert cfg.profile.seeds == (3,)
+
+
+def test_a_dotted_key_in_a_config_file_takes_a_mapping_value(tmp_path):
+    from bench.config import load_config_file
+
+    path = tmp_path / "c.json"
+    path.write_text('{"profile.demos": {"metaworld": 1}}')  # the form the "not a mapping" error suggests
+    assert resolve_run("hammer", "scr", 0, "tiny", load_config_file(path)).profile.demos_for("metaworld") == 1
 
 
 def test_a_config_folder_or_unreadable_file_is_one_user_error(tmp_path):

@@ -93,6 +93,8 @@ def test_not_a_list_of_paths_is_a_user_error():
     (lambda p: p.update(images=np.zeros((5, 0, 0, 3), np.uint8)), "images are uint8 (5, 0, 0, 3)"),
     (lambda p: p.update(images=np.zeros((4, 8, 8, 3), np.uint8)), "4 images and 5 actions"),
     (lambda p: p.update(env_infos=[1, 2]), "env_infos is a list, not a dict"),
+    (lambda p: p["actions"].__setitem__((0, 0), np.nan), "'actions' holds NaN or infinite values"),
+    (lambda p: p.update(rewards=np.full(5, np.inf)), "'rewards' holds NaN or infinite values"),
 ])
 def test_malformed_paths_are_user_errors_naming_the_field(change, expect):
     paths = _paths(n=1)

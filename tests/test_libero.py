@@ -351,6 +351,7 @@ def _small_hdf5(path: Path, prompt: str, problem_info=None, demo="demo_0", t=5, 
     ({"joints": np.zeros((4, 7))}, "demo_0/obs/joint_states is float64 (4, 7)"),
     ({"rgb": np.zeros((5, 8, 8, 3), np.float32)}, "demo_0/obs/agentview_rgb is float32 (5, 8, 8, 3); expected uint8"),
     ({"rgb": np.zeros((5, 8, 8, 4), np.uint8)}, "demo_0/obs/agentview_rgb is uint8 (5, 8, 8, 4)"),
+    ({"actions": np.full((5, 7), np.nan, np.float32)}, "demo_0/actions holds NaN or infinite values"),
 ])
 def test_malformed_libero_hdf5_is_refused_before_the_scene_is_built(tmp_path, kw, expect):
     """Read and shape-checked by ``_read`` alone: no environment exists yet."""

@@ -97,3 +97,69 @@ def test_profile_labels_with_records_are_known(tmp_path):
     assert check_profile_label(tmp_path, "tiny-1a2b3c4d") == "tiny-1a2b3c4d"
     with pytest.raises(UserError, match="did you mean 'tiny-1a2b3c4d'"):
         check_profile_label(tmp_path, "tiny-1a2b3c4e")
+    (tmp_path / "runs" / "tiny" / "metaworld").mkdir(parents=True)
+    for mixing in ("", ".", "..", "tiny/metaworld", "tiny-1a2b3c4d/metaworld"):  # folders, but not one label's
+        with pytest.raises(UserError, match="unknown profile"):
+            check_profile_label(tmp_path, mixing)
+
+
+@pytest.mark.parametrize("field", ["train", "timings", "config", "method_spec", "demos", "error"])
+def test_a_field_of_the_wrong_type_makes_the_record_unreadable(tmp_path, field, capsys):
+    from bench.records import profile_records
+
+    path = record_path(tmp_path, "tiny", "metaworld", "hammer", "scr", 0)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(make_record(**{field: "x"})))
+    with pytest.raises(UserError, match=f"'{field}' is str, not dict"):
+        read_record(path)
+    assert profile_records(tmp_path, "tiny") == []
+    assert "skipping an unreadable record" in capsys.readouterr().err
+
+
+def test_a_record_that_is_not_utf8_is_unreadable_not_a_traceback(tmp_path):
+    path = record_path(tmp_path, "tiny", "metaworld", "hammer", "scr", 0)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"\xff\xfe{")
+    with pytest.raises(UserError, match="cannot read record"):
+        read_record(path)
+
+
+@pytest.mark.parametrize("said,where", [({"seed": 7}, "seed 7 (its folder: 0)"),
+                                        ({"task": "zzz"}, "task 'zzz' (its folder: 'hammer')"),
+                                        ({"profile": "small"}, "profile 'small' (its folder: 'tiny')")])
+def test_a_record_outside_its_own_place_is_skipped_by_tables_and_not_reused_by_runs(tmp_path, said, where, capsys):
+    from bench.records import profile_records
+    from bench.runkey import current_ok_record
+
+    good = record_path(tmp_path, "tiny", "metaworld", "hammer", "scr", 1)
+    write_record(good, make_record(seed=1))
+    path = record_path(tmp_path, "tiny", "metaworld", "hammer", "scr", 0)
+    write_record(path, make_record(best=55.0, **said))
+    assert [r["seed"] for r in profile_records(tmp_path, "tiny")] == [1]
+    err = capsys.readouterr().err
+    assert "skipping a misplaced record" in err and where in err
+    if "seed" in said or "task" in said:
+        from bench.build import resolve_run
+
+        assert current_ok_record(path, resolve_run("hammer", "scr", 0, "tiny", check_weights=False)) is None
+
+
+def test_settings_no_result_depends_on_keep_the_label_and_the_record_current(tmp_path):
+    """profile.seeds (the default seed list) and profile.eval_workers change no run's result: same label,
+    and a record made with other values stays current; profile.seeds is the commands' default seed list."""
+
+    from bench.build import resolve_run
+    from bench.commands.run import default_seeds
+    from bench.profiles import get_profile
+    from bench.runkey import profile_label, record_is_current
+
+    plain = resolve_run("hammer", "scr", 0, "tiny")
+    for free in ({"profile.seeds": "5"}, {"profile.eval_workers": 2}):
+        cfg = resolve_run("hammer", "scr", 0, "tiny", free)
+        assert profile_label(cfg) == "tiny"
+        assert record_is_current({"config": json.loads(json.dumps(cfg.to_dict(), default=str))}, plain)
+    changed = resolve_run("hammer", "scr", 0, "tiny", {"profile.epochs": 3})
+    assert profile_label(changed) != "tiny"
+    assert not record_is_current({"config": json.loads(json.dumps(changed.to_dict(), default=str))}, plain)
+    assert default_seeds(get_profile("tiny"), {"profile.seeds": "5,6"}) == (5, 6)
+    assert default_seeds(get_profile("tiny"), {}) == (0, 1, 2)

@@ -272,6 +272,11 @@ def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys, monkey
         (["report", "--out", str(tmp_path)], "is a folder, not a file"),
         (["figure", "fig3a", "--out", str(blocker / "f.png")], "--out's folder"),
         (["table", "table1", "--results-dir", str(tmp_path / "no-such-results")], "no results folder"),
+        (["perf", "--sizes", "tiny", "--encoders", "cnn", "--json", str(tmp_path / "perfdir") + "/"],
+         "is a folder, not a file"),
+        (["figure", "fig3a", "--out", str(tmp_path / "f.csv")], "does not end in .png"),
+        (["report", "--out", str(tmp_path / "r.txt")], "does not end in .html"),
+        (["attention", "--task", "relocate", "--method", "scr", "--resolution", "0"], "bad --resolution 0"),
     ]
     for argv, expect in cases:
         rc = main(argv)
@@ -288,6 +293,13 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
              (["demos", "--task", "pen", "--action-noise", "-1"], "is not a noise scale"),
              (["probe", "--seeds=-1"], "bad --seeds '-1'"),
              (["probe", "--seeds", "0,0"], "bad --seeds '0,0'"),
+             (["probe", "--seeds", str(2**64 - 1)], "a seed is outside 0..2147483647"),
+             (["demos", "--task", "reacher-easy", "--start-seed", str(2**32)], f"bad --start-seed {2**32}"),
+             (["run", "--task", "pen", "--method", "state-oracle", "--set", f"profile.eval_seed={2**32}"],
+              "eval_seed"),
+             (["run", "--task", "pen", "--method", "scr", "--set", f"encoder.noise_seed={2**64}"], "noise_seed="),
+             (["run", "--task", "pen", "--method", "tadp", "--set", "condition.inversion_seed=-1"],
+              "inversion_seed=-1"),
              (["sweep", "table2", "--launcher", "ray", "--ray-cpus-per-run", "-1"], "bad --ray-cpus-per-run -1"),
              (["sweep", "table2", "--ray-timeout", "-5"], "bad --ray-timeout -5"),
              (["sweep", "table2", "--tasks", ""], "empty --tasks"),
@@ -301,6 +313,14 @@ def test_bad_numbers_and_settings_give_one_line_before_any_work(tmp_path, capsys
               "encoder.weights is not read by profile 'tiny'"),
              (["perf", "--encoders", "vc1,sd15"], "needs a condition's context"),
              (["perf", "--encoders", ","], "--encoders names no encoder"),
+             (["perf", "--sizes", ","], "--sizes ',' names no size"),
+             (["pretrain", "sd15-small", "--out", str(tmp_path / "weights")], "sd15-small needs clip-small's weights"),
+             (["pretrain", "corpus", "--out", str(tmp_path / "weights")], "--out does not apply to the corpus"),
+             (["sweep", "table2", "--slurm-partition", "gpu"], "--slurm-partition is a slurm setting"),
+             (["attention", "--run", "x.pt", "--seed", "3"], "--seed with --run"),
+             (["run", "--task", "pen", "--method", "state-oracle", "--video", "4"],
+              "--video 4 but pen is evaluated on 3 episodes"),
+             (["figure", "fig3a", "--tasks", ","], "--tasks ',' names no task"),
              (["demos", "--verify"], "no demonstrations to verify"),
              (["attention", "--task", "hammer", "--method", "orca", "--visual-tokens", "0"], "bad --visual-tokens '0'"),
              (["eval", "--run", "x.json", "--episodes", "1", "--video", "3"], "--video 3 with --episodes 1"),
@@ -326,13 +346,29 @@ def test_bad_environment_variables_are_refused_before_any_work(tmp_path, capsys,
                                ("ORCA_PROGRESS_SECONDS", "-5", "is not a number of seconds"),
                                ("ORCA_CACHE", str(a_file), "is a file, not a folder"),
                                ("ORCA_CACHE", "", "ORCA_CACHE is set but empty"),
-                               ("ORCA_DEMOS_DIR", " ", "ORCA_DEMOS_DIR is set but empty")):
+                               ("ORCA_DEMOS_DIR", " ", "ORCA_DEMOS_DIR is set but empty"),
+                               ("ORCA_CACHE", str(a_file / "sub"), "cannot be created: "),
+                               ("ORCA_DEMOS_DIR", "/proc/orca-demos", "no folder can be made in '/proc'")):
         with monkeypatch.context() as m:
             m.setenv(var, value)
             rc = main(argv)
         err = capsys.readouterr().err
         assert rc == 2 and expect in err and "Traceback" not in err, (var, value, err)
     assert not results.exists(), "nothing written"
+
+
+@pytest.mark.parametrize("blocker", ["runs", "checkpoints", "runs/tiny", "checkpoints/tiny/dmc"])
+def test_a_file_where_a_runs_folders_go_is_refused_before_any_work(tmp_path, capsys, blocker):
+    results = tmp_path / "results"
+    (results / blocker).parent.mkdir(parents=True, exist_ok=True)
+    (results / blocker).write_text("x")
+    before = sorted(results.rglob("*"))
+    for argv in (["run", "--task", "reacher-easy", "--method", "state-oracle", "--seeds", "0"],
+                 ["sweep", "table1", "--tasks", "reacher-easy", "--methods", "scr", "--seeds", "0"]):
+        rc = main([*argv, "--results-dir", str(results)])
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{str(results / blocker)!r} is a file where run" in err, err
+    assert sorted(results.rglob("*")) == before, "nothing written"
 
 
 def test_missing_or_too_few_demos_are_found_before_any_run(tmp_path, capsys, monkeypatch):
@@ -453,3 +489,17 @@ def test_a_sigkilled_sweep_leaves_no_worker_behind_and_its_rerun_finishes_the_gr
         a, b = read_record(key.record), read_record(RunKey.resolve(TASK, "state-oracle", key.seed, "tiny", settings,
                                                                     fresh).record)
         assert a["evaluations"] == b["evaluations"] and a["train"]["loss"] == b["train"]["loss"]
+
+
+def test_a_diverged_training_is_a_failed_record_not_an_ok_one(tmp_path, capsys):
+    """A non-finite training loss stops the run before its evaluations: the record says failed, and why."""
+    from bench.records import read_record
+
+    rc = main(["run", "--task", "reacher-easy", "--method", "state-oracle", "--seeds", "0", "--quiet",
+               "--set", "profile.lr=1e30", "--set", "profile.epochs=2", "--set", "profile.eval_every=2",
+               "--results-dir", str(tmp_path)])
+    assert rc == 1 and "training diverged" in capsys.readouterr().err
+    (path,) = tmp_path.glob("runs/*/dmc/reacher-easy/state-oracle/seed0.json")
+    rec = read_record(path)
+    assert rec["status"] == "failed" and rec["error"]["type"] == "FloatingPointError"
+    assert "the training loss is nan at epoch 1" in rec["error"]["message"]

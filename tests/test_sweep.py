@@ -132,6 +132,9 @@ def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     assert "hammer/scr/seed1: ValueError: stand-in failure" in text
     assert "method 'not-registered-method' is not registered" in text
     assert any(line.startswith("[8/8]") for line in lines)
+    said = [i for i, line in enumerate(lines) if "not run: method 'not-registered-method'" in line]
+    assert said and said[0] < min(i for i, line in enumerate(lines) if line.startswith("[1/8]")), \
+        "what cannot run is said when the sweep starts"
 
     # Rerun: ok records are skipped, the failed run is retried (and fails again: it is still reported).
     s2 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=2, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
@@ -254,7 +257,11 @@ def test_ray_addresses_are_checked_before_any_cluster_is_asked(tmp_path, capsys,
     cases = [(["--launcher", "ray", "--ray-address", "nonsense"], "bad --ray-address 'nonsense'"),
              (["--launcher", "ray", "--ray-address", "ray:/host:1"], "bad --ray-address"),
              (["--launcher", "ray", "--ray-address", "host:port"], "bad --ray-address"),
-             (["--ray-address", "auto"], "--ray-address 'auto' with --launcher local"),
+             (["--ray-address", "auto"], "--ray-address is a ray setting, but the launcher is local"),
+             (["--ray-timeout", "5"], "--ray-timeout is a ray setting, but the launcher is local"),
+             (["--slurm-partition", "gpu"], "--slurm-partition is a slurm setting, but the launcher is local"),
+             (["--launcher", "ray", "--no-wait"], "--no-wait is a slurm setting, but the launcher is ray"),
+             (["--wandb-project", "p"], "--wandb-project without --wandb"),
              (["--launcher", "ray", "--ray-address", f"127.0.0.1:{_free_port()}"], "nothing answers at 127.0.0.1")]
     for extra, expect in cases:
         assert main(["sweep", "table2", "--results-dir", str(tmp_path), *extra]) == 2, extra

@@ -121,6 +121,9 @@ def run(args) -> int:
         _retrain_if_missing(args.run, progress=not args.quiet)
     cfg, agent, ck, spec = load_saved_agent(args.run)
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
+    if args.video > episodes:  # the protocol's count, when --episodes is not given
+        raise UserError(f"--video {args.video} with {episodes} evaluated episodes: videos are of evaluated episodes",
+                        f"give --video {episodes} or fewer, or --episodes {args.video}")
     out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
     if args.video:
         from bench.io import check_writable_dir

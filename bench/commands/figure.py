@@ -37,13 +37,16 @@ def run(args) -> int:
 
     check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks is not None else None
+    if tasks == []:
+        raise UserError(f"--tasks {args.tasks!r} names no task", "name at least one, comma-separated, or leave "
+                        "--tasks out for every task with records")
     for t in tasks or []:
         TASKS.get(t)
     if args.out:
         from bench.io import check_writable_file
 
-        check_writable_file(args.out, "--out")
+        check_writable_file(args.out, "--out", suffix=".png")
     path, frame = write_fig3a(args.results_dir, args.profile, tasks, args.out)
     print(f"wrote {path} ({frame['task'].nunique()} tasks, {len(frame)} bars) and {path.with_suffix('.csv')}")
     return 0

@@ -48,6 +48,8 @@ def run(args) -> int:
     from bench.perf import DEFAULT_ENCODERS, render, run_perf
 
     sizes = tuple(s.strip() for s in args.sizes.split(",") if s.strip())
+    if not sizes:
+        raise UserError(f"--sizes {args.sizes!r} names no size", "use --sizes tiny,full (or one of them)")
     bad = [s for s in sizes if s not in ("tiny", "full")]
     if bad:
         raise UserError(f"unknown size(s) {bad}", "use --sizes tiny,full")
@@ -67,7 +69,7 @@ def run(args) -> int:
     if args.json:
         from bench.io import check_writable_file
 
-        check_writable_file(args.json, "--json")
+        check_writable_file(args.json, "--json", suffix=".json")
     res = run_perf(sizes, encoders, args.device, args.batch, args.image_size, args.warmup, args.repeats, args.dtype,
                    sd=not args.no_sd, orca=not args.no_orca, say=lambda s: print(s, file=sys.stderr, flush=True),
                    precision=args.precision)

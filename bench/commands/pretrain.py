@@ -57,6 +57,10 @@ def run(args) -> int:
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps {args.steps}", "give a positive number of steps")
     if args.names == ["corpus"]:
+        given = [f for f, v in (("--steps", args.steps), ("--out", args.out), ("--force", args.force)) if v]
+        if given:  # the corpus has one place (the cache) and no steps: a flag here would be ignored
+            raise UserError(f"{given[0]} does not apply to the corpus", f"drop {given[0]} (`bench pretrain corpus` "
+                            "builds the frames the recipes train on, in the cache)")
         from pretraining.corpus import TASK_NAMES, load_task_corpus
 
         for t in TASK_NAMES:
@@ -72,6 +76,12 @@ def run(args) -> int:
         RECIPES.get(n)  # unknown names fail before any work
     from bench.io import check_writable_dir
 
+    for name in order(names):  # a recipe reads the weights it requires: there, or trained by this command
+        for dep in type(RECIPES.get(name)).requires:
+            if dep not in names and not (root / dep / CARD).is_file():
+                raise UserError(f"{name} needs {dep}'s weights, which are not in {str(root / dep)!r}",
+                                f"train it first or with it: bench pretrain {dep} {name}"
+                                + (f" --out {args.out}" if args.out else ""))
     check_writable_dir(root, "--out")
     for name in order(names):
         cfg = RECIPES.get(name)

@@ -56,8 +56,11 @@ def run(args) -> int:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:
         raise UserError(f"bad --seeds {args.seeds!r}", "give comma-separated integers, e.g. 0,1") from None
-    if min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise UserError(f"bad --seeds {args.seeds!r}", "give distinct non-negative integers, e.g. 0,1")
+    from bench.profiles import MAX_SEED, bad_seeds
+
+    if bad_seeds(seeds):
+        raise UserError(f"bad --seeds {args.seeds!r}: {bad_seeds(seeds)}",
+                        f"give distinct integers from 0 to {MAX_SEED}, e.g. 0,1")
     groups = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
               "sd": probe.sd_rows()}
     rows = []

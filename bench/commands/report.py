@@ -22,6 +22,6 @@ def run(args) -> int:
     if args.out:
         from bench.io import check_writable_file
 
-        check_writable_file(args.out, "--out")
+        check_writable_file(args.out, "--out", suffix=".html")
     print(build_report(args.results_dir, profile, args.out))
     return 0

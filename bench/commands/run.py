@@ -79,6 +79,15 @@ def resolve_tasks(suite: str | None, tasks: list[str] | None) -> list[str]:
     return [t.name for t in TASKS if t.suite == suite]
 
 
+def default_seeds(profile, overrides: dict) -> tuple:
+    """The seeds a command runs without --seeds: the profile's, or ``profile.seeds`` from --set / --config."""
+    from bench.build import SECTIONS
+    from bench.config import override, split_sections
+
+    given = split_sections(dict(overrides), SECTIONS)["profile"]
+    return override(profile, {"seeds": given["seeds"]}, "profile.").seeds if "seeds" in given else profile.seeds
+
+
 def collect_overrides(args) -> dict:
     from bench.config import load_config_file, parse_assignments
 
@@ -107,16 +116,28 @@ def run(args) -> int:
     profile = get_profile(args.profile)
     tasks = resolve_tasks(args.suite, args.task)
     overrides = collect_overrides(args)
-    seeds = parse_seeds(args.seeds, profile.seeds)
+    seeds = parse_seeds(args.seeds, default_seeds(profile, overrides))
     for flag, value, least in (("--video", args.video, 0), ("--eval-workers", args.eval_workers, 1)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
+    from bench.build import resolve_run
     from bench.io import check_writable_dir, require_path
 
     require_path(args.results_dir, "--results-dir")
     for task in tasks:  # validate every run before doing any work: what a sweep's plan checks
+        if args.video:  # videos are of the last evaluation's episodes
+            cfg = resolve_run(task, method, seeds[0], args.profile, overrides, check_weights=False)
+            n = cfg.profile.eval_episodes_for(cfg.task.suite)
+            if args.video > n:
+                raise UserError(f"--video {args.video} but {task} is evaluated on {n} episodes",
+                                f"give --video {n} or fewer (or more episodes: --set profile.eval_episodes=...)")
         startable(task, method, seeds[0], args.profile, overrides)
     check_writable_dir(args.results_dir, "--results-dir")
+    from bench.runkey import RunKey
+
+    for task in tasks:
+        for seed in seeds:
+            RunKey.resolve(task, method, seed, args.profile, overrides, args.results_dir).check_outputs()
     failed = []
     user_errors = []
     for task in tasks:

@@ -47,11 +47,29 @@ def add_parser(sub):
                    help="CPUs (= torch threads) per run (default: 1 CPU; a local cluster gives cores/jobs threads)")
     r.add_argument("--ray-gpus-per-run", type=float, default=0.0)
     r.add_argument("--ray-timeout", type=float, default=0.0, help="seconds before unfinished runs are given up")
+    # each launcher's own flags with their defaults: one given with another launcher is refused, not ignored
+    p.set_defaults(_launcher_flags={name: {a.dest: a.default for a in group._group_actions}
+                                    for name, group in (("slurm", s), ("ray", r))})
     return p
 
 
+def check_flags_apply(args) -> None:
+    """A launcher's flags only with that launcher; W&B's project and entity only with --wandb."""
+    from bench.errors import UserError
+
+    for launcher, flags in getattr(args, "_launcher_flags", {}).items():
+        given = [d for d, default in flags.items() if getattr(args, d) != default]
+        if given and args.launcher != launcher:
+            flag = "--" + given[0].replace("_", "-")
+            raise UserError(f"{flag} is a {launcher} setting, but the launcher is {args.launcher}",
+                            f"add --launcher {launcher}, or drop {flag}")
+    extra = [f for f, v in (("--wandb-project", args.wandb_project), ("--wandb-entity", args.wandb_entity)) if v]
+    if extra and not args.wandb:
+        raise UserError(f"{extra[0]} without --wandb", "add --wandb to log to Weights & Biases, or drop it")
+
+
 def run(args) -> int:
-    from bench.commands.run import collect_overrides, parse_seeds
+    from bench.commands.run import collect_overrides, default_seeds, parse_seeds
     from bench.profiles import get_profile
     from bench.sweep import RayOptions, SlurmOptions, logging_overrides, parse_list, sweep
 
@@ -67,12 +85,10 @@ def run(args) -> int:
                                ("--ray-gpus-per-run", args.ray_gpus_per_run, 0), ("--ray-timeout", args.ray_timeout, 0)):
         if not value >= least:  # before a cluster is asked for anything
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more (see `bench sweep --help`)")
+    check_flags_apply(args)
     if args.ray_address:
         from bench.sweep import check_ray_address, check_ray_reachable
 
-        if args.launcher != "ray":
-            raise UserError(f"--ray-address {args.ray_address!r} with --launcher {args.launcher}",
-                            "add --launcher ray to run on that cluster, or drop --ray-address")
         check_ray_address(args.ray_address)
         if not args.dry_run:
             check_ray_reachable(args.ray_address)
@@ -87,8 +103,9 @@ def run(args) -> int:
         from bench.device import resolve_device
 
         resolve_device(str(split_sections(dict(overrides), SECTIONS)["profile"].get("device", profile.device)))
+    seeds = parse_seeds(args.seeds, default_seeds(profile, overrides))
     summary = sweep(
-        args.tables, launcher=args.launcher, profile=profile.name, seeds=parse_seeds(args.seeds, profile.seeds),
+        args.tables, launcher=args.launcher, profile=profile.name, seeds=seeds,
         jobs=args.jobs, results_dir=args.results_dir, tasks=parse_list(args.tasks), methods=parse_list(args.methods),
         overrides=overrides or None, force=args.force, dry_run=args.dry_run,
         slurm=SlurmOptions(partition=args.slurm_partition, gpus=args.slurm_gpus, cpus=args.slurm_cpus,
