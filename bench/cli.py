@@ -66,10 +66,23 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bench: interrupted; finished runs are kept, a rerun resumes the rest", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # `bench list | head`: the reader left; say nothing more, as Unix tools do
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())  # so the interpreter's final flush cannot raise again
+    except BrokenPipeError:
+        if not _stdout_reader_gone():  # only stdout's reader leaving (`bench list | head`) is quiet
+            raise
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the final flush cannot raise again
         return 141
+
+
+def _stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose reading end has closed (poll reports an error on the writing end)."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poller.poll(0))
+    except (OSError, ValueError, AttributeError):  # no file descriptor (a replaced stdout), no poll
+        return False
 
 
 if __name__ == "__main__":

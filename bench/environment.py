@@ -23,27 +23,32 @@ def check_environment(environ=os.environ) -> None:
             continue
         if not value.strip():
             raise UserError(f"{var} is set but empty", f"unset it, or set it to the folder for {what}")
-        path = Path(value)
-        if path.exists() and not path.is_dir():
-            raise UserError(f"{var}={value!r} is a file, not a folder", f"set it to the folder for {what}")
-        if not path.exists():  # it will be made: under a file, or where no folder can be made, fails now
-            why = _cannot_create(path)
-            if why:
-                raise UserError(f"{var}={value!r} cannot be created: {why}", f"set it to a folder for {what} "
-                                "that exists or can be made")
+        try:
+            why = _not_a_folder(Path(value))
+        except OSError as e:  # e.g. a parent that cannot be searched
+            why = f"cannot be looked at ({e.strerror or e})"
+        if why:
+            raise UserError(f"{var}={value!r} {why}", f"set it to a folder for {what} (one that exists or can be made)")
     interval_seconds(environ)
 
 
-def _cannot_create(path: Path) -> str:
-    """Why ``path`` (missing) could not be made as a folder, or "": its nearest existing ancestor must be a
-    folder a sub-folder can be made in (probed with a temporary one, removed again)."""
+def _not_a_folder(path: Path) -> str:
+    """"" when ``path`` is a folder or can be made as one (the nearest existing ancestor is probed with a
+    temporary sub-folder, removed again); else why not."""
     import tempfile
 
-    base = next((p for p in path.absolute().parents if p.exists()), None)
-    if base is None or not base.is_dir():
-        return f"{str(base)!r} is a file"
+    from bench.io import blocking_file
+
+    blocker = blocking_file(path.absolute())
+    if blocker is not None:
+        if blocker == path.absolute():
+            return "is a file, not a folder"
+        return f"cannot be created: {str(blocker)!r} is a file"
+    if path.is_dir():
+        return ""
+    base = next(p for p in path.absolute().parents if p.exists())
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".orca-probe.", dir=base))
     except OSError as e:
-        return f"no folder can be made in {str(base)!r} ({e.strerror or e})"
+        return f"cannot be created: no folder can be made in {str(base)!r} ({e.strerror or e})"
     return ""

@@ -63,13 +63,20 @@ def require_path(path: str | Path, what: str) -> Path:
     return Path(path)
 
 
+def blocking_file(folder: str | Path) -> Path | None:
+    """The first of ``folder`` and its ancestors that exists and is not a folder (so ``folder`` cannot be
+    made), else None."""
+    folder = Path(folder)
+    return next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), None)
+
+
 def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     """Create ``path`` if needed and write (then delete) a file in it: an unwritable results folder is
     found before a run starts, not after hours of training."""
     from bench.errors import UserError
 
     path = require_path(path, what)
-    blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+    blocker = blocking_file(path)
     if blocker is not None:
         raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is a file, not a folder",
                         "give a folder path (one that exists or can be created)")

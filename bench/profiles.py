@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
-from bench.errors import unknown_name
+from bench.errors import UserError, unknown_name
 
 
 @dataclass(frozen=True)
@@ -209,8 +209,9 @@ SUITE_FIELDS: dict[str, tuple[int, str]] = {
 }
 
 
-#: Encoder settings only a profile that loads full-size models reads (where the weights come from).
-LOADING_ONLY = ("weights", "hub_id")
+#: Encoder settings only a profile that loads full-size models reads (where the weights come from; ``hub_id``
+#: is not one: SigLIP's tiny build takes its shapes from it).
+LOADING_ONLY = ("weights",)
 
 
 #: Profile settings no run's result depends on: the default seed list (a run has its own seed) and the
@@ -221,6 +222,12 @@ RESULT_FREE = ("seeds", "eval_workers")
 
 #: Seeds are offset and mixed into 64-bit generator seeds (episode starts, batch orders): keep them below 2**31.
 MAX_SEED = 2**31 - 1
+
+
+def check_seed(value, what: str) -> None:
+    """UserError unless ``value`` is one seed (an integer from 0 to ``MAX_SEED``); ``what`` names the setting."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise UserError(f"{what}={value!r} is not a seed", f"give an integer from 0 to {MAX_SEED}")
 
 
 def bad_seeds(seeds) -> str:
@@ -246,8 +253,7 @@ def check_profile(p: Profile, suites=None) -> Profile:
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise bad(key, value, rule)
-    if p.eval_seed > MAX_SEED:  # episode i starts from eval_seed + i, a simulator seed below 2**32
-        raise bad("eval_seed", p.eval_seed, f"a seed from 0 to {MAX_SEED}")
+    check_seed(p.eval_seed, "profile.eval_seed")  # episode i starts from eval_seed + i, a simulator seed < 2**32
     if p.upstream_batch_size == 1:
         raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
     if not isinstance(p.lr, (int, float)) or not p.lr > 0 or p.lr == float("inf"):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -38,6 +39,8 @@ REQUIRED = {
 #: Fields tables, reports and the runner read when a record has them: the right type or the record is unreadable.
 OPTIONAL = {"method_spec": dict, "config": dict, "overrides": dict, "train": dict, "timings": dict, "demos": dict,
             "machine": dict, "error": dict}
+#: A run's own record file; other ``seed*.json`` files beside it are stray copies.
+OWN_NAME = re.compile(r"seed(\d+)\.json")
 PROTOCOL_KEYS = ("demos", "epochs", "eval_every", "eval_episodes", "metric_rule", "camera", "image_size", "history")
 
 
@@ -84,8 +87,8 @@ def validate(record: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(evaluations, list) or not all(_evaluation_ok(ev) for ev in evaluations):
             problems.append("every evaluation is an object with an integer epoch, a finite mean and a list of "
                             "episode objects, each with a finite metric")
-    if record.get("status") == "failed" and "error" not in record:
-        problems.append("a failed record needs 'error'")
+    if record.get("status") == "failed" and not isinstance(record.get("error"), dict):
+        problems.append("a failed record needs an 'error' object")
     if problems:
         raise UserError(f"record does not match schema {SCHEMA_VERSION}: {'; '.join(problems)}",
                         "regenerate it with `bench run ... --force`")
@@ -133,10 +136,8 @@ def profile_records(results_dir: str | Path, label: str, status: str | None = No
 
     root = Path(results_dir) / "runs" / label
     kept: dict[tuple[str, str, int], dict[str, Any]] = {}
-    import re
-
     # A run's own file (seed<k>.json) first: it is the one kept, and named, when a stray copy is there too.
-    paths = sorted(root.rglob("seed*.json"), key=lambda p: (re.fullmatch(r"seed\d+\.json", p.name) is None, str(p)))
+    paths = sorted(root.rglob("seed*.json"), key=lambda p: (OWN_NAME.fullmatch(p.name) is None, str(p)))
     for path in paths:
         try:
             rec = read_record(path)
@@ -164,20 +165,19 @@ def profile_records(results_dir: str | Path, label: str, status: str | None = No
 
 
 def misplacement(record: dict[str, Any], path: Path, label_root: Path) -> str:
-    """"" when ``record`` lies where its own (profile, suite, task, method, seed) put it under ``label_root``
-    (``<results>/runs/<label>``), else what differs: a copied or edited file must not count as another run."""
-    import re
+    """"" when ``record`` says the run whose place ``path`` is under ``label_root`` (``<results>/runs/<label>``;
+    a stray copy beside a run's own file is compared on its folders), else what differs: a copied or edited
+    file must not count as another run."""
+    from bench.runkey import RunKey
 
     try:
         suite, task, method = path.relative_to(label_root).parts[:3]
     except ValueError:
         return f"is not under {label_root}"
-    said = {"profile": (record["profile"], label_root.name), "suite": (record["suite"], suite),
-            "task": (record["task"], task), "method": (record["method"], method)}
-    own = re.fullmatch(r"seed(\d+)\.json", path.name)
-    if own:
-        said["seed"] = (record["seed"], int(own.group(1)))
-    wrong = [f"{k} {have!r} (its folder: {want!r})" for k, (have, want) in said.items() if have != want]
+    own = OWN_NAME.fullmatch(path.name)
+    key = RunKey(label_root.parent.parent, label_root.name, suite, task, method,
+                 int(own.group(1)) if own else record["seed"])
+    wrong = key.mismatches(record)
     return f"says {', '.join(wrong)}" if wrong else ""
 
 
@@ -186,8 +186,6 @@ def check_profile_label(results_dir: str | Path, label: str) -> str:
     ``tiny-1a2b3c4d`` exist only there); else UserError listing the labels that do."""
     from bench.errors import unknown_name
     from bench.profiles import PROFILES
-
-    import re
 
     runs = Path(results_dir) / "runs"
     if label in PROFILES or (re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", label) and (runs / label).is_dir()):

@@ -21,14 +21,19 @@ from typing import Any
 from bench.errors import UserError
 
 
+def result_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """The overrides a run's result depends on: not logging.*, nor the profile's RESULT_FREE settings."""
+    from bench.profiles import RESULT_FREE
+
+    free = {f"profile.{k}" for k in RESULT_FREE}
+    return {k: v for k, v in overrides.items() if not k.startswith("logging.") and k not in free}
+
+
 def profile_label(cfg) -> str:
     """The profile's name, plus a hash of the overrides that change results (logging never does)."""
     from bench.io import stable_hash
 
-    from bench.profiles import RESULT_FREE
-
-    free = {f"profile.{k}" for k in RESULT_FREE}
-    changed = {k: v for k, v in cfg.overrides().items() if not k.startswith("logging.") and k not in free}
+    changed = result_overrides(cfg.overrides())
     return cfg.profile.name if not changed else f"{cfg.profile.name}-{stable_hash(changed, 8)}"
 
 
@@ -99,16 +104,25 @@ class RunKey:
     def check_outputs(self) -> None:
         """No file stands where this run's record, checkpoint or video folders go (``runs`` or a label folder
         made a file): found before the run's work, not when its record is written after it."""
+        from bench.io import blocking_file
+
         for out in (self.record, self.checkpoint, self.video(0)):
-            blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+            blocker = blocking_file(out.parent)
             if blocker is not None:
                 raise UserError(f"{str(blocker)!r} is a file where run {self.name} writes its folders",
                                 f"move it away (its place is a folder under {str(self.results_dir)!r})")
 
+    def identity(self) -> dict[str, Any]:
+        """What a record at this key's path must say about itself, by record field."""
+        return {"profile": self.label, "suite": self.suite, "task": self.task, "method": self.method, "seed": self.seed}
+
+    def mismatches(self, record: dict[str, Any]) -> list[str]:
+        """The fields where ``record`` says another run than this key's, as "field 'said' (its place: 'key')"."""
+        return [f"{k} {record.get(k)!r} (its place: {v!r})" for k, v in self.identity().items() if record.get(k) != v]
+
     def matches(self, record: dict[str, Any]) -> bool:
-        """Whether ``record`` is this run's (what a record at this key's path must say about itself)."""
-        return (record.get("profile"), record.get("suite"), record.get("task"), record.get("method"),
-                record.get("seed")) == (self.label, self.suite, self.task, self.method, self.seed)
+        """Whether ``record`` is this run's."""
+        return not self.mismatches(record)
 
 
 # --- is a run finished?  (the runner's skip check and the sweep plan's: one function) --------------------

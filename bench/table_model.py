@@ -197,9 +197,12 @@ def build_table(grid: Grid, results_dir: str | Path = "results", profile: str = 
     failures = tuple((r.task, r.method, int(r.seed), r.error) for r in df[df["status"] == "failed"].itertuples())
     # Record paths do not name overrides: say which runs of a cell used settings beyond the profile's.
     changed: dict[str, int] = {}
+    from bench.runkey import result_overrides
+
     for rec in ok["record"]:
-        if rec.get("overrides"):
-            text = ", ".join(f"{k}={v}" for k, v in sorted(rec["overrides"].items()))
+        given = result_overrides(rec.get("overrides") or {})
+        if given:
+            text = ", ".join(f"{k}={v}" for k, v in sorted(given.items()))
             changed[text] = changed.get(text, 0) + 1
     extra = tuple(f"{n} run(s) used settings beyond profile {profile}: {text}." for text, n in changed.items())
     sizes = sorted({_model_size(rec, profile) for rec in ok["record"]}) or [_model_size({}, profile)]

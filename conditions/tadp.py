@@ -233,10 +233,9 @@ class TadpConfig(ConditionConfig):
                 raise UserError(f"{where}: {key}={getattr(self, key)}", f"use {least} or more")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise UserError(f"{where}: lr={self.lr}", "use a positive, finite learning rate (default 5e-3)")
-        from bench.profiles import MAX_SEED
+        from bench.profiles import check_seed
 
-        if not 0 <= self.inversion_seed <= MAX_SEED:
-            raise UserError(f"{where}: inversion_seed={self.inversion_seed}", f"give a seed from 0 to {MAX_SEED}")
+        check_seed(self.inversion_seed, f"{where}: inversion_seed")
 
     def build(self, inputs: ConditionInputs) -> Condition:
         return TadpCondition(self, inputs)

@@ -68,12 +68,10 @@ class EncoderConfig:
         if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 0 or size % 8):
             raise UserError(f"{where}: image_size={size!r}", "give 0 (the frames as rendered) or a positive multiple "
                                                              "of 8 (the VAE's downsampling), e.g. 64")
-        seed = getattr(self, "noise_seed", None)
-        if seed is not None:
-            from bench.profiles import MAX_SEED
+        if getattr(self, "noise_seed", None) is not None:
+            from bench.profiles import check_seed
 
-            if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-                raise UserError(f"{where}: noise_seed={seed!r}", f"give a seed from 0 to {MAX_SEED}")
+            check_seed(self.noise_seed, f"{where}: noise_seed")
         for key in ("resize", "crop"):  # 0: keep the size / skip the crop (encoders._common.pixels)
             value = getattr(self, key, None)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):

@@ -61,11 +61,14 @@ def test_run_writes_a_record(tmp_path):
 
 
 def test_a_reader_that_leaves_early_gets_no_traceback():
-    """`bench list | head -1`: the pipe closes under the writer; it stops quietly."""
-    p = subprocess.Popen([sys.executable, "-m", "bench.cli", "list"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         bufsize=0)
-    p.stdout.read(5)
-    p.stdout.close()
-    err = p.stderr.read().decode()
-    p.wait(timeout=60)
-    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    """`bench list | head -1`: the pipe's reader is gone before the output is written; it stops quietly."""
+    import os
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        p = subprocess.run([sys.executable, "-m", "bench.cli", "list"], stdout=write_end, stderr=subprocess.PIPE,
+                           text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert p.returncode == 141 and "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr

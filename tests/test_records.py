@@ -32,7 +32,8 @@ def test_round_trip(tmp_path):
     ({"best": None}, "finite numeric 'best'"),
     ({"status": "done"}, "status"),
     ({"protocol": {"demos": 5}}, "protocol lacks"),
-    ({"status": "failed"}, "needs 'error'"),
+    ({"status": "failed"}, "needs an 'error' object"),
+    ({"status": "failed", "error": None}, "needs an 'error' object"),
     ({"best": float("nan")}, "finite numeric 'best'"),
     ({"seed": True}, "'seed' is a bool"),
     ({"evaluations": [1, 2]}, "every evaluation is an object"),
@@ -124,9 +125,9 @@ def test_a_record_that_is_not_utf8_is_unreadable_not_a_traceback(tmp_path):
         read_record(path)
 
 
-@pytest.mark.parametrize("said,where", [({"seed": 7}, "seed 7 (its folder: 0)"),
-                                        ({"task": "zzz"}, "task 'zzz' (its folder: 'hammer')"),
-                                        ({"profile": "small"}, "profile 'small' (its folder: 'tiny')")])
+@pytest.mark.parametrize("said,where", [({"seed": 7}, "seed 7 (its place: 0)"),
+                                        ({"task": "zzz"}, "task 'zzz' (its place: 'hammer')"),
+                                        ({"profile": "small"}, "profile 'small' (its place: 'tiny')")])
 def test_a_record_outside_its_own_place_is_skipped_by_tables_and_not_reused_by_runs(tmp_path, said, where, capsys):
     from bench.records import profile_records
     from bench.runkey import current_ok_record

@@ -262,10 +262,9 @@ def run(args) -> int:
         least = 0 if flag == "--start-seed" else 1
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
-    from bench.profiles import MAX_SEED
+    from bench.profiles import check_seed
 
-    if args.start_seed > MAX_SEED:  # seeds tried count up from it, each a simulator seed below 2**32
-        raise UserError(f"bad --start-seed {args.start_seed}", f"give a seed from 0 to {MAX_SEED}")
+    check_seed(args.start_seed, "--start-seed")  # seeds tried count up from it, each a simulator seed below 2**32
     if not (0.0 <= args.action_noise < 10.0) or args.action_noise != args.action_noise:
         raise UserError(f"--action-noise {args.action_noise} is not a noise scale",
                         "give 0 (the plain expert) or a small positive number of action half-widths, e.g. 0.1")

@@ -84,8 +84,17 @@ def default_seeds(profile, overrides: dict) -> tuple:
     from bench.build import SECTIONS
     from bench.config import override, split_sections
 
+    from bench.profiles import MAX_SEED, bad_seeds
+
     given = split_sections(dict(overrides), SECTIONS)["profile"]
-    return override(profile, {"seeds": given["seeds"]}, "profile.").seeds if "seeds" in given else profile.seeds
+    if "seeds" not in given:
+        return profile.seeds
+    seeds = override(profile, {"seeds": given["seeds"]}, "profile.").seeds
+    why = bad_seeds(seeds) if seeds else "no seed given"
+    if why:
+        raise UserError(f"bad profile.seeds {given['seeds']!r}: {why}",
+                        f"give distinct integers from 0 to {MAX_SEED}, e.g. profile.seeds=0,1,2 (or --seeds)")
+    return seeds
 
 
 def collect_overrides(args) -> dict:

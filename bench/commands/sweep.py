@@ -55,8 +55,11 @@ def add_parser(sub):
 
 def check_flags_apply(args) -> None:
     """A launcher's flags only with that launcher; W&B's project and entity only with --wandb."""
-    from bench.errors import UserError
+    from bench.errors import UserError, unknown_name
+    from bench.sweep import LAUNCHERS
 
+    if args.launcher not in LAUNCHERS:  # named first: "--slurm-gpus with launcher slrum" would mislead
+        raise unknown_name("launcher", args.launcher, LAUNCHERS)
     for launcher, flags in getattr(args, "_launcher_flags", {}).items():
         given = [d for d, default in flags.items() if getattr(args, d) != default]
         if given and args.launcher != launcher:
