@@ -39,6 +39,15 @@ def test_a_record_made_with_other_settings_is_refused_before_any_work(record, mo
     assert main(["eval", "--run", str(record), "--retrain"]) == 2
 
 
+def test_more_videos_than_the_records_episodes_are_refused_before_retraining(record, monkeypatch, capsys):
+    import bench.retrain
+
+    monkeypatch.setattr(bench.retrain, "retrain", lambda *a, **k: pytest.fail("retrained first"))
+    episodes = json.loads(record.read_text())["protocol"]["eval_episodes"]
+    assert main(["eval", "--run", str(record), "--retrain", "--video", str(episodes + 1)]) == 2
+    assert f"--video {episodes + 1} with {episodes} evaluated episodes" in capsys.readouterr().err
+
+
 def test_difference_names_what_a_rerun_changed():
     rec = json.loads(RECORD.read_text())
     assert difference(rec, json.loads(RECORD.read_text())) == ""

@@ -107,6 +107,12 @@ def _refuse_multitask(run: str) -> None:
                         "a member task's own run")
 
 
+def _check_video(videos: int, episodes: int) -> None:
+    if videos > episodes:  # the protocol's count, when --episodes is not given
+        raise UserError(f"--video {videos} with {episodes} evaluated episodes: videos are of evaluated episodes",
+                        f"give --video {episodes} or fewer, or --episodes {videos}")
+
+
 def run(args) -> int:
     from bench.evaluate import Evaluator, write_video
 
@@ -117,18 +123,20 @@ def run(args) -> int:
         raise UserError(f"--video {args.video} with --episodes {args.episodes}: videos are of evaluated episodes",
                         f"give --video {args.episodes} or fewer, or more --episodes")
     _refuse_multitask(args.run)
-    if args.retrain:
-        _retrain_if_missing(args.run, progress=not args.quiet)
-    cfg, agent, ck, spec = load_saved_agent(args.run)
-    episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
-    if args.video > episodes:  # the protocol's count, when --episodes is not given
-        raise UserError(f"--video {args.video} with {episodes} evaluated episodes: videos are of evaluated episodes",
-                        f"give --video {episodes} or fewer, or --episodes {args.video}")
     out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
     if args.video:
         from bench.io import check_writable_dir
 
         check_writable_dir(out_dir, "the videos folder")
+    if args.retrain:
+        if Path(args.run).suffix == ".json" and Path(args.run).is_file():  # the record's protocol, before retraining
+            from bench.records import read_record
+
+            _check_video(args.video, args.episodes or int(read_record(args.run)["protocol"]["eval_episodes"]))
+        _retrain_if_missing(args.run, progress=not args.quiet)
+    cfg, agent, ck, spec = load_saved_agent(args.run)
+    episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
+    _check_video(args.video, episodes)
     with Evaluator(agent, cfg, spec, args.workers) as evaluator:
         eps = evaluator(episodes, args.video)
     for ep in eps:
