@@ -113,10 +113,10 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
     if spec.suite not in prof.demos or spec.suite not in prof.eval_episodes:
         raise UserError(f"profile {prof.name!r} sets no demos/eval_episodes for suite {spec.suite!r}",
                         f"add it, e.g. --set profile.demos='{{\"{spec.suite}\": 5}}'")
-    from bench.profiles import LOADING_ONLY
+    from bench.profiles import unread_under
 
-    ignored = sorted(set(sections["encoder"]) & set(LOADING_ONLY)) if prof.model_size == "tiny" else []
-    if ignored:  # tiny builds seeded random weights: these would only change the run's label
+    ignored = unread_under(prof, sections["encoder"])
+    if ignored:
         raise UserError(f"encoder.{ignored[0]} is not read by profile {prof.name!r}, which builds tiny models "
                         "with seeded random weights", "drop it, or use a profile that loads weights "
                         "(--profile small or paper)")

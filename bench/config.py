@@ -131,10 +131,10 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise UserError(f"config file {str(path)!r} must hold a mapping of sections", 'e.g. {"profile": {"epochs": 5}}')
     flat: dict[str, Any] = {}
     for section, values in data.items():
-        if "." not in str(section) and not isinstance(values, dict):
+        dotted = "." in str(section)
+        if not dotted and not isinstance(values, dict):
             raise UserError(f"config file {str(path)!r}: section {section!r} is a {type(values).__name__}, not a mapping",
                             f'write it as {{"{section}": {{"key": value}}}} (or "{section}.key": value)')
-        dotted = "." in str(section)
         pairs = [(str(section), values)] if dotted else [(f"{section}.{k}", v) for k, v in values.items()]
         for key, value in pairs:  # "profile.demos": {...} is one setting whose value is a mapping
             if key in flat:

@@ -214,6 +214,12 @@ SUITE_FIELDS: dict[str, tuple[int, str]] = {
 LOADING_ONLY = ("weights",)
 
 
+def unread_under(p: Profile, settings) -> list[str]:
+    """The encoder ``settings`` (names) that profile ``p`` never reads: LOADING_ONLY ones when it builds tiny
+    models with seeded random weights, where they would only change a run's label."""
+    return sorted(set(settings) & set(LOADING_ONLY)) if p.model_size == "tiny" else []
+
+
 #: Profile settings no run's result depends on: the default seed list (a run has its own seed) and the
 #: evaluation workers (fixed episode groups, bench/profiles.py above).  Overriding them changes neither a
 #: run's label nor whether its record is current.
@@ -242,8 +248,6 @@ def bad_seeds(seeds) -> str:
 
 
 def check_profile(p: Profile, suites=None) -> Profile:
-    from bench.errors import UserError
-
     def bad(key: str, value, rule: str):
         return UserError(f"bad value {value!r} for profile.{key} (profile {p.name!r})", f"give {rule}")
 
@@ -267,12 +271,10 @@ def check_profile(p: Profile, suites=None) -> Profile:
             raise unknown_name(f"encoder in profile.encoder_settings (profile {p.name!r}):", enc, ENCODERS.names())
         if not isinstance(settings, dict):
             raise bad(f"encoder_settings[{enc!r}]", settings, 'a mapping of that encoder\'s settings, e.g. {"weights": "PATH"}')
-        ignored = sorted(set(settings) & set(LOADING_ONLY)) if p.model_size == "tiny" else []
+        ignored = unread_under(p, settings)
         if ignored:
             raise bad(f"encoder_settings[{enc!r}]", settings, f"no {ignored[0]!r}: profile {p.name!r} builds tiny "
                       "models with seeded random weights (use a profile that loads weights: small or paper)")
-    import dataclasses
-
     fields = {f.name for e in ENCODERS for f in dataclasses.fields(e) if f.init and f.name != "name"}
     for key in p.encoder_defaults:  # applied to every encoder that has the setting: one that none has is a typo
         if key not in fields:

@@ -6,7 +6,6 @@ checkpoint at epoch e continues exactly as the uninterrupted run would have.
 from __future__ import annotations
 
 import math
-
 from typing import Callable
 
 import torch

@@ -8,6 +8,7 @@ encodes one sequence and broadcasts it over the batch.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -70,7 +71,7 @@ class CoOpConfig(ConditionConfig):
         if not 1 <= self.n_ctx <= MAX_LENGTH - 3:
             raise UserError(f"condition {self.name!r}: n_ctx={self.n_ctx}",
                             f"learn 1 to {MAX_LENGTH - 3} context rows (paper: 4), leaving room for a word, bos and eos")
-        if not (self.init_std >= 0 and self.init_std != float("inf")):
+        if not (self.init_std >= 0 and math.isfinite(self.init_std)):
             raise UserError(f"condition {self.name!r}: init_std={self.init_std}",
                             "use a finite, non-negative std (CoOp: 0.02)")
 

@@ -246,7 +246,7 @@ class OrcaConfig(ConditionConfig):
         if self.projection_kernel < 1 or self.projection_kernel % 2 == 0:
             raise UserError(f"{where}: projection_kernel={self.projection_kernel}",
                             "use an odd kernel size (1, 3, 5, ...: the grid keeps its size; paper: 3)")
-        if not (self.init_std >= 0 and self.init_std != float("inf")):
+        if not (self.init_std >= 0 and math.isfinite(self.init_std)):
             raise UserError(f"{where}: init_std={self.init_std}", "use a finite, non-negative std (0.02)")
 
     def build(self, inputs: ConditionInputs) -> Condition:

@@ -107,9 +107,12 @@ def _refuse_multitask(run: str) -> None:
                         "a member task's own run")
 
 
-def _check_video(videos: int, episodes: int) -> None:
-    if videos > episodes:  # the protocol's count, when --episodes is not given
-        raise UserError(f"--video {videos} with {episodes} evaluated episodes: videos are of evaluated episodes",
+def _check_video(videos: int, episodes: int, given: bool) -> None:
+    """Videos are of evaluated episodes: ``episodes`` from --episodes (``given``) or the run's protocol
+    (the record's, read before --retrain retrains, then the loaded run's)."""
+    if videos > episodes:
+        what = f"--episodes {episodes}" if given else f"{episodes} evaluated episodes"
+        raise UserError(f"--video {videos} with {what}: videos are of evaluated episodes",
                         f"give --video {episodes} or fewer, or --episodes {videos}")
 
 
@@ -119,9 +122,8 @@ def run(args) -> int:
     for flag, value, least in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1), ("--video", args.video, 0)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
-    if args.video and args.episodes and args.video > args.episodes:
-        raise UserError(f"--video {args.video} with --episodes {args.episodes}: videos are of evaluated episodes",
-                        f"give --video {args.episodes} or fewer, or more --episodes")
+    if args.episodes:
+        _check_video(args.video, args.episodes, given=True)
     _refuse_multitask(args.run)
     out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
     if args.video:
@@ -129,14 +131,15 @@ def run(args) -> int:
 
         check_writable_dir(out_dir, "the videos folder")
     if args.retrain:
-        if Path(args.run).suffix == ".json" and Path(args.run).is_file():  # the record's protocol, before retraining
+        if not args.episodes and Path(args.run).suffix == ".json" and Path(args.run).is_file():  # before retraining
             from bench.records import read_record
 
-            _check_video(args.video, args.episodes or int(read_record(args.run)["protocol"]["eval_episodes"]))
+            _check_video(args.video, int(read_record(args.run)["protocol"]["eval_episodes"]), given=False)
         _retrain_if_missing(args.run, progress=not args.quiet)
     cfg, agent, ck, spec = load_saved_agent(args.run)
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
-    _check_video(args.video, episodes)
+    if not args.episodes:  # the protocol's count (a given --episodes was checked above)
+        _check_video(args.video, episodes, given=False)
     with Evaluator(agent, cfg, spec, args.workers) as evaluator:
         eps = evaluator(episodes, args.video)
     for ep in eps:

@@ -83,7 +83,6 @@ def default_seeds(profile, overrides: dict) -> tuple:
     """The seeds a command runs without --seeds: the profile's, or ``profile.seeds`` from --set / --config."""
     from bench.build import SECTIONS
     from bench.config import override, split_sections
-
     from bench.profiles import MAX_SEED, bad_seeds
 
     given = split_sections(dict(overrides), SECTIONS)["profile"]
@@ -110,7 +109,7 @@ def collect_overrides(args) -> dict:
 
 
 def run(args) -> int:
-    from bench.build import get_method, method_for
+    from bench.build import get_method, method_for, resolve_run
     from bench.profiles import get_profile
     from bench.runner import run_one
     from bench.sweep import startable
@@ -129,7 +128,6 @@ def run(args) -> int:
     for flag, value, least in (("--video", args.video, 0), ("--eval-workers", args.eval_workers, 1)):
         if value is not None and value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
-    from bench.build import resolve_run
     from bench.io import check_writable_dir, require_path
 
     require_path(args.results_dir, "--results-dir")
