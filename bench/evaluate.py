@@ -3,8 +3,8 @@
 Episode i of every evaluation starts from seed ``profile.eval_seed + i``, so all evaluations (and all
 methods) see the same start states.  Within a process, episodes step in lockstep so the encoder runs on
 a batch of frames; across processes, episodes are split among ``workers`` spawned workers, each with its
-own simulators and renderers, that rebuild the agent from its config and load the trained state.
-Evaluation never reads demonstration files.
+own simulators and renderers, that rebuild the agent from its config and load the trained state.  The
+simulators are kept for the run's evaluations (``EnvPool``).  Evaluation never reads demonstration files.
 """
 from __future__ import annotations
 
@@ -58,12 +58,37 @@ def _raw_inputs(uses_pixels: bool, envs, observations, size: int) -> torch.Tenso
     return torch.from_numpy(np.stack([o.state for o in observations])).float()
 
 
+class EnvPool:
+    """One task's simulators, made on first use and kept for every evaluation of a run.
+
+    Making one with its first frame's renderer costs 0.2-1.2 s (LIBERO: about 5 s), where a reset costs
+    milliseconds; a used simulator reset from a seed runs the same episode, frame for frame, as a fresh one
+    (tests/test_suites.py), so keeping them changes no result."""
+
+    def __init__(self, task):
+        self.task = task
+        self._envs: list = []
+
+    def take(self, k: int) -> list:
+        while len(self._envs) < k:
+            self._envs.append(self.task.make_env())
+        return self._envs[:k]
+
+    def close(self) -> None:
+        for env in self._envs:
+            env.close()
+        self._envs.clear()
+
+
 @torch.no_grad()
 def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], video_episodes: int = 0,
-                 video_size: int = 256, progress: str = "") -> list[dict[str, Any]]:
+                 video_size: int = 256, progress: str = "", pool: EnvPool | None = None) -> list[dict[str, Any]]:
+    """One lockstep batch of episodes, on simulators from ``pool`` (made here and closed after when None)."""
     agent.eval()
-    envs = [task.make_env() for _ in seeds]
+    own = pool is None
+    pool = EnvPool(task) if own else pool
     try:
+        envs = pool.take(len(seeds))
         observations = [env.reset(s) for env, s in zip(envs, seeds)]
         k, horizon, h = len(seeds), profile.eval_horizon_for(task), profile.history
         rewards = np.zeros((k, horizon), dtype=np.float64)
@@ -96,8 +121,8 @@ def run_episodes(agent, task, profile, uses_pixels: bool, seeds: list[int], vide
                 observations[i], rewards[i, t], info = env.step(actions[i])
                 successes[i, t] = info.success
     finally:
-        for env in envs:
-            env.close()
+        if own:
+            pool.close()
     out = []
     for i, seed in enumerate(seeds):
         out.append({
@@ -126,21 +151,26 @@ def _init_worker(spec: AgentSpec) -> None:
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
     cfg, agent = rebuild_agent(spec)
-    _WORKER.update(cfg=cfg, agent=agent)
+    _WORKER.update(cfg=cfg, agent=agent, pool=EnvPool(cfg.task))
 
 
 def _worker_run(state: dict, seeds: list[int], video_episodes: int) -> list[dict]:
     cfg, agent = _WORKER["cfg"], _WORKER["agent"]
     agent.load_trainable_state(state)
-    return run_episodes(agent, cfg.task, cfg.profile, type(cfg.encoder).uses_pixels, seeds, video_episodes)
+    return run_episodes(agent, cfg.task, cfg.profile, type(cfg.encoder).uses_pixels, seeds, video_episodes,
+                        pool=_WORKER["pool"])
 
 
 class Evaluator:
-    """Evaluates the live agent; with ``workers`` > 1, in a pool of spawned processes kept for the run."""
+    """Evaluates the live agent; with ``workers`` > 1, in a pool of spawned processes kept for the run.
+    Inline episodes run on ``envs`` (the evaluator's own simulators when None, closed with it)."""
 
-    def __init__(self, agent, cfg, agent_spec: AgentSpec | None = None, workers: int = 1, progress: bool = False):
+    def __init__(self, agent, cfg, agent_spec: AgentSpec | None = None, workers: int = 1, progress: bool = False,
+                 envs: EnvPool | None = None):
         self.agent, self.cfg, self.workers = agent, cfg, max(1, int(workers))
         self.progress = progress
+        self._own_envs = envs is None
+        self.envs = EnvPool(cfg.task) if envs is None else envs
         self.last_ms_per_frame = float("nan")
         self._spec = agent_spec
         self._pool: cf.ProcessPoolExecutor | None = None
@@ -164,7 +194,7 @@ class Evaluator:
             label = f"eval {self.cfg.task.name}/{self.cfg.method.name}" if self.progress else ""
             return [r for i, (g, v) in enumerate(zip(groups, videos))
                     for r in run_episodes(self.agent, self.cfg.task, self.cfg.profile, uses_pixels, g, v,
-                                          progress=label and f"{label} ({i + 1}/{len(groups)})")]
+                                          progress=label and f"{label} ({i + 1}/{len(groups)})", pool=self.envs)]
         if self._pool is None:
             self._pool = cf.ProcessPoolExecutor(min(self.workers, len(groups)), mp_context=mp.get_context("spawn"),
                                                 initializer=_init_worker, initargs=(self._spec,))
@@ -177,6 +207,8 @@ class Evaluator:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
+        if self._own_envs:
+            self.envs.close()
 
     def __enter__(self):
         return self

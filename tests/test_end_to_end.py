@@ -131,6 +131,26 @@ def test_saved_run_reevaluates_to_the_same_episodes(oracle_record):
     assert eps == rec["evaluations"][-1]["episodes"]
 
 
+def test_an_evaluator_keeps_its_simulators_and_they_change_no_result(oracle_record, monkeypatch):
+    from bench.commands.eval import load_saved_agent
+    from bench.evaluate import Evaluator, run_episodes
+
+    _, rec = oracle_record
+    cfg, agent, _, spec = load_saved_agent(rec["_path"])
+    made = []
+    make_env = type(cfg.task).make_env
+    monkeypatch.setattr(type(cfg.task), "make_env", lambda self: made.append(1) or make_env(self))
+    cfg = dataclasses.replace(cfg, profile=dataclasses.replace(cfg.profile, eval_batch=1))
+    with Evaluator(agent, cfg, spec, workers=1) as evaluator:
+        kept = [evaluator(2), evaluator(2)]
+        assert len(made) == 1, "one simulator serves both batches of one and both evaluations"
+    fresh = [e for s in evaluator.seeds(2) for e in run_episodes(agent, cfg.task, cfg.profile, False, [s])]
+    for e in fresh:
+        e.pop("_model_ms_per_frame")
+    assert len(made) == 3 and kept[0] == kept[1] == fresh
+    assert evaluator.envs.take(0) == [] and not evaluator.envs._envs, "closed with the evaluator"
+
+
 @pytest.mark.slow
 def test_parallel_workers_give_the_same_episodes(oracle_record):
     from bench.commands.eval import load_saved_agent

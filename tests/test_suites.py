@@ -86,6 +86,34 @@ def test_reset_step_determinism(task_env):
     assert np.max(np.abs(other - a[0][0])) > 1e-6, f"{spec.name}: seeds 3 and 4 give the same start"
 
 
+def test_a_used_simulator_replays_a_fresh_ones_episode(task_env):
+    """Evaluation keeps its simulators across episodes (bench.evaluate.EnvPool): reset from a seed after
+    other episodes must give a fresh simulator's episode, states, rewards and frames alike."""
+    spec, env = task_env
+    rng = np.random.default_rng(1)
+    low, high = env.action_bounds
+    actions = rng.uniform(low, high, size=(8, env.action_dim)).astype(np.float32)
+
+    def episode(e, seed):
+        out = [e.reset(seed).state, e.render(SIZE)]
+        for a in actions:
+            obs, r, info = e.step(a)
+            out += [obs.state, e.physics_state(), np.float64(r), info.success, e.render(SIZE)]
+        return out
+
+    for seed in (9, 10):  # the fixture's simulator has run other tests' episodes; then one of its own
+        episode(env, seed)
+    used = episode(env, 8)
+    fresh_env = spec.make_env()
+    try:
+        fresh = episode(fresh_env, 8)
+    finally:
+        fresh_env.close()
+    assert len(used) == len(fresh)
+    for i, (u, f) in enumerate(zip(used, fresh)):
+        np.testing.assert_array_equal(u, f, err_msg=f"{spec.name}: item {i} of the episode differs")
+
+
 def test_actions_are_clipped_to_the_bounds(task_env):
     spec, env = task_env
     low, high = env.action_bounds
