@@ -4,8 +4,9 @@ Values are keyed by a hash of everything they depend on (the caller builds the k
 ``.npy`` (frames, uint8) or ``.pt`` (tensors), written atomically.  ``ORCA_CACHE`` moves the cache;
 deleting it is always safe.  Computing an entry holds an advisory lock on it, so sweep workers that
 need the same frames or features at once compute them once: the others wait, then read.  An entry that
-cannot be read is moved aside (``<entry>.corrupt-<time>``, kept for inspection), reported in one line
-naming it, and recomputed.
+cannot be read, or that reads as something other than what its caller expects (``shape`` / ``dtype``: a
+file overwritten by hand, a half-copied cache), is moved aside (``<entry>.corrupt-<time>``, kept for
+inspection), reported in one line naming it, and recomputed; temporaries a killed writer left are removed.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from bench.io import atomic_path, set_aside, stable_hash, write_text
+from bench.io import atomic_path, first_line, set_aside, stable_hash, write_text
 from bench.provenance import REPO_ROOT
 
 
@@ -37,29 +38,38 @@ class DiskCache:
     def path(self, key: dict[str, Any], suffix: str) -> Path:
         return self.dir / f"{stable_hash(key, 24)}{suffix}"
 
-    def get_or_compute_array(self, key: dict[str, Any], compute: Callable[[], np.ndarray]) -> np.ndarray:
+    def get_or_compute_array(self, key: dict[str, Any], compute: Callable[[], np.ndarray],
+                             shape: tuple | None = None, dtype=None) -> np.ndarray:
+        """The cached array for ``key`` (computed and stored when missing).  ``shape`` (``None`` for any
+        size of a dimension, ``...`` for any trailing dimensions) and ``dtype`` are what it must be."""
         def save(value, tmp):
             with open(tmp, "wb") as f:
                 np.save(f, value, allow_pickle=False)
 
         return self._get_or_compute(key, ".npy", lambda p: np.load(p, allow_pickle=False),
-                                    lambda: np.ascontiguousarray(compute()), save)
+                                    lambda: np.ascontiguousarray(compute()), save,
+                                    lambda v: mismatch(v, np.ndarray, shape, dtype))
 
-    def get_or_compute_tensor(self, key: dict[str, Any], compute: Callable[[], torch.Tensor]) -> torch.Tensor:
+    def get_or_compute_tensor(self, key: dict[str, Any], compute: Callable[[], torch.Tensor],
+                              shape: tuple | None = None, dtype=None) -> torch.Tensor:
+        """As ``get_or_compute_array``, for a torch tensor."""
         return self._get_or_compute(key, ".pt", lambda p: torch.load(p, map_location="cpu", weights_only=True),
-                                    lambda: compute().detach().cpu().contiguous(), lambda v, tmp: torch.save(v, tmp))
+                                    lambda: compute().detach().cpu().contiguous(), lambda v, tmp: torch.save(v, tmp),
+                                    lambda v: mismatch(v, torch.Tensor, shape, dtype))
 
-    def _get_or_compute(self, key, suffix, load, compute, save):
+    def _get_or_compute(self, key, suffix, load, compute, save, check):
         path = self.path(key, suffix)
-        value = self._read(path, load, heal=False)
+        value = self._read(path, load, check, heal=False)
         if value is not None:
             return value
         with _locked(path):
             # Another process may have computed it while this one waited; a file that still cannot be
             # read (truncated by a full disk, a copy, a crash outside atomic writes) is set aside.
-            value = self._read(path, load, heal=True)
+            value = self._read(path, load, check, heal=True)
             if value is not None:
                 return value
+            for stale in path.parent.glob(f".{path.name}.*.tmp{path.suffix}"):  # a killed writer's (we hold the lock)
+                stale.unlink(missing_ok=True)
             self.misses += 1
             value = compute()
             with atomic_path(path) as tmp:
@@ -67,9 +77,10 @@ class DiskCache:
             self._write_key(path, key)
         return value
 
-    def _read(self, path: Path, load, heal: bool):
-        """The value at ``path``, or None when there is none (or, outside the lock, it cannot be read:
-        the caller retries under the lock, where an unreadable entry is moved aside and recomputed)."""
+    def _read(self, path: Path, load, check, heal: bool):
+        """The value at ``path``, or None when there is none (or, outside the lock, it cannot be read or
+        is not what ``check`` expects: the caller retries under the lock, where such an entry is moved
+        aside and recomputed)."""
         if not path.exists():
             return None
         try:
@@ -77,22 +88,37 @@ class DiskCache:
         except MemoryError:  # the machine's problem, not the entry's
             raise
         except Exception as e:  # noqa: BLE001 - any failure to read a cache entry means: compute it again
-            if heal and path.exists():
-                set_aside(path, "corrupt", f"is an unreadable cache entry ({type(e).__name__}: {_first_line(e)}); "
-                                           "recomputing it")
-                self.healed.append(str(path))
-            return None
-        self.hits += 1
-        return value
+            problem = f"is an unreadable cache entry ({type(e).__name__}: {first_line(e, 200)})"
+        else:
+            wrong = check(value)
+            if wrong is None:
+                self.hits += 1
+                return value
+            problem = f"is a cache entry that {wrong}"
+        if heal and path.exists():
+            set_aside(path, "corrupt", f"{problem}; recomputing it")
+            self.healed.append(str(path))
+        return None
 
     def _write_key(self, path: Path, key: dict[str, Any]) -> None:
         # The key beside the value: makes the cache inspectable (`cat .cache/orca-bench/*/x.json`).
         write_text(path.with_suffix(".json"), json.dumps(key, sort_keys=True, default=str, indent=1))
 
 
-def _first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return text[0][:200] if text else ""
+def mismatch(value, kind: type, shape: tuple | None, dtype) -> str | None:
+    """How ``value`` differs from a ``kind`` of ``shape`` and ``dtype`` (None: it does not)."""
+    if not isinstance(value, kind):
+        return f"holds a {type(value).__name__}, not a {kind.__name__}"
+    got = tuple(value.shape)
+    if shape is not None:
+        fixed = shape[:-1] if shape and shape[-1] is Ellipsis else shape
+        ok = len(got) >= len(fixed) if len(fixed) < len(shape) else len(got) == len(fixed)
+        if not ok or any(want is not None and want != g for want, g in zip(fixed, got)):
+            said = ", ".join("any" if w is None else "..." if w is Ellipsis else str(w) for w in shape)
+            return f"has shape {got}, where ({said}) is expected"
+    if dtype is not None and value.dtype != dtype:
+        return f"has dtype {value.dtype}, where {dtype} is expected"
+    return None
 
 
 @contextlib.contextmanager

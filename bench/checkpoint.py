@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.errors import UserError
-from bench.io import load_torch, save_torch, set_aside
+from bench.io import first_line, load_torch, save_torch, set_aside
 
 #: What a final checkpoint must hold for ``bench eval`` / ``bench attention`` to rebuild the agent.
 FINAL_KEYS = ("task", "method", "seed", "profile", "overrides", "feature_shape", "action_dim", "agent")
@@ -50,8 +50,8 @@ class Checkpointer:
         except MemoryError:  # the machine's problem, not the file's
             raise
         except Exception as e:  # noqa: BLE001 - truncated, not a checkpoint, written by other code
-            set_aside(path, "corrupt", f"is an unreadable resume point ({type(e).__name__}: "
-                                       f"{str(e).splitlines()[0][:160] if str(e) else ''}); starting from epoch 0")
+            set_aside(path, "corrupt", f"is an unreadable resume point ({type(e).__name__}: {first_line(e)}); "
+                                       "starting from epoch 0")
             return Resume()
         if ck["config"] != self.config:
             set_aside(path, "stale", "is a resume point written under other settings than this run's; "
@@ -61,8 +61,13 @@ class Checkpointer:
             set_aside(path, "stale", "is a resume point of another model (its tensors do not match this run's); "
                                      "starting from epoch 0")
             return Resume()
+        try:  # first: torch checks the groups before it changes anything, and the agent stays untouched
+            optimizer.load_state_dict(ck["optimizer"])
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            set_aside(path, "stale", "is a resume point whose optimizer state does not fit this run's "
+                                     f"({type(e).__name__}: {first_line(e)}); starting from epoch 0")
+            return Resume()
         agent.load_trainable_state(ck["agent"])
-        optimizer.load_state_dict(ck["optimizer"])
         return Resume(int(ck["epoch"]), list(ck["losses"]), list(ck["evaluations"]))
 
     def save_partial(self, epoch: int, losses: list, evaluations: list, agent, optimizer) -> None:

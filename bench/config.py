@@ -42,7 +42,7 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
             except json.JSONDecodeError as e:
                 raise UserError(f"bad value {value!r} for {key}: not a JSON object", 'write it as {"dmc": 5}') from e
         if not isinstance(value, Mapping):
-            raise UserError(f"bad value {value!r} for {key}", "give a mapping")
+            raise UserError(f"bad value {value!r} for {key}: not a mapping", 'write it as a JSON object, e.g. {"dmc": 5}')
         return dict(value)
     try:
         if hint is bool:
@@ -85,7 +85,8 @@ def override(config: Any, values: Mapping[str, Any], where: str = "") -> Any:
         if key not in names:
             near = close_matches(key, names)
             hint = f"did you mean {', '.join(near)}? " if near else ""
-            raise UserError(f"unknown setting {label!r}", f"{hint}valid settings: {', '.join(names)}")
+            raise UserError(f"unknown setting {label!r}", f"{hint}valid settings: {', '.join(names)}" if names
+                            else f"{where.rstrip('.') or 'it'} ({type(config).__name__}) has no settings")
         changes[key] = _coerce(value, hints[key], label)
     return dataclasses.replace(config, **changes)
 

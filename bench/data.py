@@ -142,7 +142,8 @@ def _static_features(encoder, condition, raw: torch.Tensor, cache: DiskCache, pr
     if not getattr(encoder, "caches_prepared", False) or (condition is not None and condition.prepare(raw[:1]) is not None):
         return _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label, device=device)
     prepared = cache.get_or_compute_tensor(prepared_key,
-                                           lambda: _chunked(encoder.prepare, raw, progress=label, device=device))
+                                           lambda: _chunked(encoder.prepare, raw, progress=label, device=device),
+                                           shape=(len(raw), ...))
     context = condition(None, 1) if condition is not None else None
     return _chunked(lambda p: encoder.features(p, context), prepared, progress=label, device=device)
 
@@ -169,19 +170,22 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     learnable = trains_upstream(encoder, condition)
     device = cfg.profile.device
     with torch.no_grad():
-        shape = tuple(frame_features(encoder, condition, to_device(raw[:1], device)).shape[1:])
+        probe = frame_features(encoder, condition, to_device(raw[:1], device))
+    shape = tuple(probe.shape[1:])
+    rows = (len(raw), ...)  # what every per-frame cache entry must have (a wrong one is recomputed)
     if learnable:
         enc_inputs = cache.get_or_compute_tensor(
-            prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label, device=device))
+            prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label, device=device), shape=rows)
         if condition is not None and condition.prepare(raw[:1]) is not None:
             cond_key = condition_prepare_key(cfg, condition, frames_id, raw[:1])
             cond_inputs = cache.get_or_compute_tensor(
-                cond_key, lambda: _chunked(condition.prepare, raw, progress=label, device=device))
+                cond_key, lambda: _chunked(condition.prepare, raw, progress=label, device=device), shape=rows)
     else:
         ctx_key = condition_key(condition, raw[:1]) if condition is not None else None
         enc_inputs = cache.get_or_compute_tensor(
             {**base_key, "stage": "features", "condition": ctx_key},
-            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label, device))
+            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label, device),
+            shape=(len(raw), *shape), dtype=probe.dtype)
     obs = np.concatenate([e.obs for e in demos.episodes])
     proprio = torch.from_numpy(obs[:, : cfg.task.proprio_dim]).float()
     actions = torch.from_numpy(np.concatenate([e.actions for e in demos.episodes])).float()

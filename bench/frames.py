@@ -52,7 +52,9 @@ def demo_frames(spec, demos: DemoSet, size: int, cache: DiskCache | None = None,
                 env = env or spec.make_env()
                 return render_episode(spec, env, ep, size)
 
-            out.append(cache.get_or_compute_array(frames_key(spec, ep, size), compute))
+            images = getattr(ep, "images", None)
+            shape = images.shape if images is not None else (len(ep), size, size, 3)
+            out.append(cache.get_or_compute_array(frames_key(spec, ep, size), compute, shape=shape, dtype=np.uint8))
     finally:
         if env is not None:
             env.close()

@@ -38,6 +38,13 @@ def warn(message: str) -> None:
     print(f"bench: warning: {message}", file=sys.stderr, flush=True)
 
 
+def first_line(e: BaseException, width: int = 160) -> str:
+    """An exception's first line for a one-line message, marked where it is cut."""
+    lines = str(e).strip().splitlines()
+    line = lines[0] if lines else ""
+    return line if len(line) <= width else line[:width].rstrip() + "..."
+
+
 def set_aside(path: str | Path, reason: str, why: str = "") -> Path:
     """Move ``path`` to ``<path>.<reason>-<UTC time>`` (kept for inspection, never read again) and say so in
     one line naming both files; returns the new path."""

@@ -59,6 +59,23 @@ def _evaluation_ok(ev) -> bool:
             and all(isinstance(e, dict) and _finite(e.get("metric")) for e in ev["episodes"]))
 
 
+def _numbers(values, finite: bool) -> bool:
+    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and (not finite or math.isfinite(x))
+               for x in values)
+
+
+def _inner_problems(record: dict[str, Any]) -> list[str]:
+    """The numbers reports and figures add up inside the optional objects (``timings``, ``train.loss``)."""
+    problems = []
+    timings, train = record.get("timings"), record.get("train")
+    if isinstance(timings, dict) and not _numbers([v for v in timings.values() if v is not None], finite=False):
+        problems.append("every 'timings' value is a number")
+    if isinstance(train, dict) and "loss" in train and not (
+            isinstance(train["loss"], list) and _numbers(train["loss"], finite=record.get("status") == "ok")):
+        problems.append("'train.loss' is a list of numbers (finite in an ok record)")
+    return problems
+
+
 def validate(record: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(record, dict):
         raise UserError(f"a record is a JSON object, not {type(record).__name__}", "delete it and rerun that run")
@@ -71,6 +88,7 @@ def validate(record: dict[str, Any]) -> dict[str, Any]:
     for key, typ in OPTIONAL.items():
         if record.get(key) is not None and not isinstance(record[key], typ):
             problems.append(f"{key!r} is {type(record[key]).__name__}, not {typ.__name__}")
+    problems += _inner_problems(record)
     if record.get("schema") not in (None, SCHEMA_VERSION) and "schema" not in [p.split("'")[1] for p in problems if "'" in p]:
         problems.append(f"schema {record.get('schema')} is not {SCHEMA_VERSION}")
     if record.get("status") not in ("ok", "failed"):

@@ -497,9 +497,11 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
         for spec in p.runs:  # a file where a run's folders go: refused now, not after that run's work
             RunKey.of(spec.config(), results_dir).check_outputs()
     jobs = jobs or available_cores()
+    # A profile's own torch_threads wins over the share of the cores (bench.runner.torch_threads).
+    threads = sorted({spec.config().profile.torch_threads or threads_per_job(jobs) for spec in p.runs}) or [threads_per_job(jobs)]
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
-        + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {threads_per_job(jobs)} threads"
-           if launcher == "local" else ""))
+        + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {'/'.join(map(str, threads))} "
+           f"thread{'s' if threads != [1] else ''}" if launcher == "local" else ""))
     for gap in p.unavailable + p.invalid:  # said now, not only in the summary hours later
         log(f"  not run: {gap}")
     if p.runs:

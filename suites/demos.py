@@ -84,21 +84,26 @@ class DemoSet:
         if not path.exists():
             raise UserError(f"no demonstrations at {str(path)!r}",
                             f"generate them with `bench demos --task {path.stem}`")
+        task = path.name.split(".")[0]  # <task>.npz or <task>.partial.npz
+        fix = f"regenerate them with `bench demos --task {task} --force` (or restore the committed files with git)"
+        if verify and not meta_path.exists():  # it holds the checksum: without it nothing could be checked
+            raise UserError(f"demonstrations {str(path)!r} have no {meta_path.name} beside them", fix)
         try:  # a truncated or foreign file: one line naming it, never a zipfile traceback
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
+        except Exception as e:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError
+            raise UserError(f"cannot read demonstrations {str(path)!r}: {type(e).__name__}: {e}", fix) from e
+        try:
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        except Exception as e:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError, JSONDecodeError
-            raise UserError(f"cannot read demonstrations {str(path)!r}: {type(e).__name__}: {e}",
-                            f"regenerate them with `bench demos --task {path.stem} --force` "
-                            "(or restore the committed file with git)") from e
+        except Exception as e:  # noqa: BLE001 - JSONDecodeError, UnicodeDecodeError, OSError
+            raise UserError(f"cannot read {str(meta_path)!r}: {type(e).__name__}: {e}", fix) from e
+        if not isinstance(meta, dict):
+            raise UserError(f"{str(meta_path)!r} holds a {type(meta).__name__}, not the demonstrations' metadata", fix)
         missing = [k for k in ("seeds", "lengths", *cls.ARRAYS) if k not in arrays]
         if missing:
-            raise UserError(f"demonstrations {str(path)!r} lack {', '.join(missing)}",
-                            f"regenerate them with `bench demos --task {path.stem} --force`")
-        if verify and meta.get("checksum") and arrays_checksum(arrays) != meta["checksum"]:
-            raise UserError(f"demonstrations {str(path)!r} do not match their checksum",
-                            f"regenerate them with `bench demos --task {path.stem} --force`")
+            raise UserError(f"demonstrations {str(path)!r} lack {', '.join(missing)}", fix)
+        if verify and arrays_checksum(arrays) != meta.get("checksum"):
+            raise UserError(f"demonstrations {str(path)!r} do not match the checksum in {meta_path.name}", fix)
         episodes, start = [], 0
         for seed, length in zip(arrays["seeds"], arrays["lengths"]):
             sl = slice(start, start + int(length))
@@ -170,12 +175,12 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
     episodes: list[Episode] = []
     rejected: list[dict] = []
     next_seed = start_seed
-    if partial.exists():
-        prev = DemoSet.load(partial, verify=False)
+    prev = resume_point(partial)
+    if prev is not None:
         check_action_noise(spec.name, prev.meta, action_noise)
         episodes = prev.episodes
         rejected = prev.meta.get("rejected", [])
-        next_seed = int(prev.meta.get("next_seed", start_seed))
+        next_seed = int(prev.meta["next_seed"])
     env = spec.make_env()
     expert = None
     t0 = time.time()
@@ -221,6 +226,29 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
         if p.exists():
             p.unlink()
     return demos
+
+
+def resume_point(partial: Path) -> "DemoSet | None":
+    """The demos a killed generation saved, or None.  The episodes (.npz) and where to go on (.json) are two
+    writes: a pair that does not match (a kill between them), or cannot be read, is set aside and the
+    generation starts over, never resumes on a wrong seed or on edited episodes."""
+    from bench.io import set_aside
+
+    meta = partial.with_suffix(".json")
+    if not partial.exists():
+        if meta.exists():
+            set_aside(meta, "corrupt", f"is a resume point without its {partial.name}; starting over")
+        return None
+    try:
+        prev = DemoSet.load(partial)  # verified: the json's checksum is of these episodes
+        int(prev.meta["next_seed"])
+        return prev
+    except (UserError, KeyError, TypeError, ValueError) as e:
+        why = e.problem if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
+        for p in (partial, meta):
+            if p.exists():
+                set_aside(p, "corrupt", f"is an unusable resume point of demo generation ({why}); starting over")
+        return None
 
 
 def _noise_meta(action_noise: float) -> dict:

@@ -88,6 +88,44 @@ def test_an_unreadable_entry_is_set_aside_reported_and_recomputed(tmp_path, caps
     assert (again.hits, again.misses) == (1, 0)  # healed for good
 
 
+def test_an_entry_that_reads_as_something_else_is_recomputed(tmp_path, capsys):
+    """A file overwritten with other contents loads fine; what its caller expects (shape, dtype, kind)
+    catches it, and a killed writer's temporary goes with the recompute."""
+    cache = DiskCache("t", root=tmp_path)
+    frames = lambda: np.zeros((6, 4, 4, 3), np.uint8)  # noqa: E731
+    cache.get_or_compute_array({"k": 1}, frames, shape=(6, 4, 4, 3), dtype=np.uint8)
+    cache.get_or_compute_tensor({"k": 2}, lambda: torch.ones(6, 2), shape=(6, ...), dtype=torch.float32)
+    np.save(cache.path({"k": 1}, ".npy"), np.zeros((5, 4, 4, 3), np.uint8))  # a frame short
+    torch.save(torch.ones(6, 2, dtype=torch.float16), cache.path({"k": 2}, ".pt"))
+    torch.save({"x": 1}, cache.path({"k": 3}, ".pt"))
+    leftover = cache.path({"k": 1}, ".npy").with_name(f".{cache.path({'k': 1}, '.npy').name}.abc123.tmp.npy")
+    leftover.write_bytes(b"half")
+    fresh = DiskCache("t", root=tmp_path)
+    assert fresh.get_or_compute_array({"k": 1}, frames, shape=(6, 4, 4, 3), dtype=np.uint8).shape == (6, 4, 4, 3)
+    assert fresh.get_or_compute_tensor({"k": 2}, lambda: torch.ones(6, 2), shape=(6, ...),
+                                       dtype=torch.float32).dtype == torch.float32
+    assert torch.equal(fresh.get_or_compute_tensor({"k": 3}, lambda: torch.zeros(2)), torch.zeros(2))
+    assert (fresh.misses, fresh.hits, len(fresh.healed)) == (3, 0, 3)
+    err = capsys.readouterr().err
+    assert "has shape (5, 4, 4, 3), where (6, 4, 4, 3) is expected" in err
+    assert "has dtype torch.float16, where torch.float32 is expected" in err and "holds a dict" in err
+    assert not leftover.exists()
+    again = DiskCache("t", root=tmp_path)
+    again.get_or_compute_tensor({"k": 2}, lambda: torch.zeros(1), shape=(6, ...), dtype=torch.float32)
+    assert (again.hits, again.misses) == (1, 0)
+
+
+def test_expected_shapes_take_wildcards():
+    from bench.cache import mismatch
+
+    x = np.zeros((4, 3, 2))
+    assert mismatch(x, np.ndarray, (4, None, 2), None) is None
+    assert mismatch(x, np.ndarray, (4, ...), x.dtype) is None
+    assert mismatch(x, np.ndarray, (4, 3), None) is not None  # a missing dimension
+    assert mismatch(x, np.ndarray, (5, ...), None) is not None
+    assert mismatch(x, np.ndarray, (4, 3, 2, ...), None) is None
+
+
 def _read_corrupt(root: str, marker_dir: str, barrier) -> list[int]:
     cache = DiskCache("t", root=Path(root))
     barrier.wait()

@@ -131,6 +131,31 @@ def test_saved_run_reevaluates_to_the_same_episodes(oracle_record):
     assert eps == rec["evaluations"][-1]["episodes"]
 
 
+def test_bench_eval_evaluates_with_the_profiles_threads(oracle_record, monkeypatch, capsys):
+    """Other thread counts round differently and behaviour cloning amplifies it: `bench eval` must use the
+    record's profile's count (tiny: 1), whatever the process was started with."""
+    import json
+
+    import torch
+
+    from bench import cli
+    from bench.evaluate import Evaluator
+
+    _, rec = oracle_record
+    seen = []
+    call = Evaluator.__call__
+    monkeypatch.setattr(Evaluator, "__call__", lambda self, *a, **k: seen.append(torch.get_num_threads()) or call(self, *a, **k))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert cli.main(["--quiet", "eval", "--run", rec["_path"]]) == 0
+        assert seen == [1] and torch.get_num_threads() == 2, "the profile's count, the caller's restored after"
+    finally:
+        torch.set_num_threads(before)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["per_episode"] == [e["metric"] for e in rec["evaluations"][-1]["episodes"]]
+
+
 def test_an_evaluator_keeps_its_simulators_and_they_change_no_result(oracle_record, monkeypatch):
     from bench.commands.eval import load_saved_agent
     from bench.evaluate import Evaluator, run_episodes

@@ -40,11 +40,20 @@ def test_round_trip(tmp_path):
     ({"evaluations": [{"epoch": 1, "mean": "x", "episodes": []}]}, "finite mean"),
     ({"evaluations": [{"epoch": 1, "mean": 1.0, "episodes": [1]}]}, "episode objects"),
     ({"evaluations": [{"epoch": 1, "mean": 1.0, "episodes": [{"metric": float("inf")}]}]}, "finite metric"),
+    ({"timings": {"seconds_total": "abc"}}, "every 'timings' value is a number"),
+    ({"train": {"loss": ["x"]}}, "'train.loss' is a list of numbers"),
+    ({"train": {"loss": 0.5}}, "'train.loss' is a list of numbers"),
+    ({"train": {"loss": [0.5, float("nan")]}}, "finite in an ok record"),
 ])
 def test_schema_rejects_bad_records(broken, expect):
     with pytest.raises(UserError) as e:
         validate(make_record(**broken))
     assert expect in e.value.problem
+
+
+def test_a_failed_records_loss_may_end_non_finite():
+    validate(make_record(status="failed", best=None, error={"type": "FloatingPointError", "message": "nan"},
+                         train={"loss": [0.5, float("nan")]}, timings={"seconds_total": 3.0, "x": None}))
 
 
 def test_missing_key_is_named(tmp_path):

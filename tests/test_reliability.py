@@ -128,7 +128,7 @@ def _killed_at_epoch(monkeypatch, epoch: int):
     return real
 
 
-@pytest.mark.parametrize("damage,reason", [("truncate", "corrupt"), ("other-config", "stale")])
+@pytest.mark.parametrize("damage,reason", [("truncate", "corrupt"), ("other-config", "stale"), ("optimizer", "stale")])
 def test_a_bad_resume_point_is_set_aside_and_the_run_starts_over(tmp_path, cache, monkeypatch, capsys, damage, reason):
     from bench.io import load_torch, save_torch
 
@@ -142,9 +142,13 @@ def test_a_bad_resume_point_is_set_aside_and_the_run_starts_over(tmp_path, cache
     assert partial.exists()
     if damage == "truncate":
         partial.write_bytes(partial.read_bytes()[:100])
-    else:  # written under settings that differ (a profile default changed since)
+    elif damage == "other-config":  # written under settings that differ (a profile default changed since)
         ck = load_torch(partial)
         ck["config"]["profile"]["lr"] = 0.5
+        save_torch(partial, ck)
+    else:  # an optimizer of other parameter groups (code that changed them): it must not block the run
+        ck = load_torch(partial)
+        ck["optimizer"] = {"state": {}, "param_groups": []}
         save_torch(partial, ck)
     capsys.readouterr()
     rec = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path)

@@ -238,6 +238,41 @@ def test_demos_command_resumes_extends_and_verifies(tmp_path, monkeypatch, capsy
     assert "ok" in capsys.readouterr().out
 
 
+def test_an_unusable_demo_resume_point_is_set_aside_and_generation_starts_over(tmp_path, monkeypatch, capsys):
+    """The episodes (.npz) and where to go on (.json) are two writes: a kill between them leaves a pair that
+    does not match.  Resuming on it would roll a seed out twice or keep edited episodes."""
+    from bench.commands.demos import generate_task
+    from bench.errors import UserError
+    from suites.demos import DemoSet, demo_path
+
+    monkeypatch.setenv("ORCA_DEMOS_DIR", str(tmp_path))
+    name = "button-press-topdown"
+    generate_task(name, 2, progress=False)
+    final = demo_path(name)
+    partial, meta = final.with_name(f"{name}.partial.npz"), final.with_name(f"{name}.partial.json")
+    good = DemoSet.load(final)
+    DemoSet(name, good.episodes[:1], {"rejected": [], "next_seed": 1}).save(partial, meta)
+    older = json.loads(meta.read_text())
+    DemoSet(name, good.episodes, {"rejected": [], "next_seed": 2}).save(partial, tmp_path / "newer.json")
+    meta.write_text(json.dumps(older))  # the kill came after the episodes' write, before the json's
+    final.unlink()
+    final.with_suffix(".json").unlink()
+    capsys.readouterr()
+    r = generate_task(name, 3, progress=False)  # resumed on the stale json, seed 1 would run twice
+    assert r["episodes"] == 3 and [e.seed for e in DemoSet.load(final).episodes] == [0, 1, 2]
+    err = capsys.readouterr().err
+    assert "unusable resume point" in err and "do not match the checksum" in err
+    assert len(list(tmp_path.glob(f"{name}.partial.npz.corrupt-*"))) == 1 and not partial.exists()
+
+    final.with_suffix(".json").write_text("[]")
+    with pytest.raises(UserError, match="holds a list") as e:
+        DemoSet.load(final)
+    assert f"bench demos --task {name} --force" in e.value.fix
+    final.with_suffix(".json").unlink()
+    with pytest.raises(UserError, match=f"no {name}.json beside them"):
+        DemoSet.load(final)
+
+
 def test_dmc_score_keeps_its_scale_on_a_capped_episode():
     walker = TASKS.get("walker-walk")
     full = np.full(1000, 0.5)

@@ -77,7 +77,7 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
     from bench.io import write_json
     from bench.progress import Progress
     from bench.registry import TASKS
-    from suites.demos import DemoSet, check_action_noise, generate_demos, with_meta
+    from suites.demos import DemoSet, check_action_noise, generate_demos, resume_point, with_meta
 
     spec = TASKS.get(name)
     final, partial, log_path = _paths(name)
@@ -99,8 +99,8 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
                 ).save(partial, partial.with_suffix(".json"))
         write_json(log_path, log)
     done = 0
-    if partial.exists():
-        prev = DemoSet.load(partial, verify=False)
+    prev = resume_point(partial)  # an unusable one is set aside here, before the progress bar counts it
+    if prev is not None:
         done = len(prev.episodes)
         # A kill between an episode's log entry and its save: that seed runs again, log it once.
         log = [e for e in log if e["seed"] < int(prev.meta.get("next_seed", start_seed))]

@@ -140,7 +140,11 @@ def run(args) -> int:
     episodes = args.episodes or cfg.profile.eval_episodes_for(cfg.task.suite)
     if not args.episodes:  # the protocol's count (a given --episodes was checked above)
         _check_video(args.video, episodes, given=False)
-    with Evaluator(agent, cfg, spec, args.workers) as evaluator:
+    from bench.runner import torch_threads
+
+    # The profile's thread count, as `bench run` uses: kernels split over other thread counts round
+    # differently, and behaviour cloning amplifies that into other episodes.
+    with torch_threads(cfg.profile.torch_threads), Evaluator(agent, cfg, spec, args.workers) as evaluator:
         eps = evaluator(episodes, args.video)
     for ep in eps:
         frames = ep.pop("_video", None)
