@@ -117,7 +117,8 @@ def mismatch(value, kind: type, shape: tuple | None, dtype) -> str | None:
             said = ", ".join("any" if w is None else "..." if w is Ellipsis else str(w) for w in shape)
             return f"has shape {got}, where ({said}) is expected"
     if dtype is not None and value.dtype != dtype:
-        return f"has dtype {value.dtype}, where {dtype} is expected"
+        name = lambda d: getattr(d, "__name__", str(d))  # noqa: E731 - numpy's scalar types print as classes
+        return f"has dtype {name(value.dtype)}, where {name(dtype)} is expected"
     return None
 
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from bench.errors import UserError
 from bench.io import first_line, load_torch, save_torch, set_aside
 
@@ -80,7 +82,8 @@ class Checkpointer:
             "config": self.config, "overrides": cfg.overrides(), "task": cfg.task.name, "method": cfg.method.name,
             "seed": cfg.seed, "profile": cfg.profile.name, "label": self.key.label,
             "feature_shape": list(feature_shape), "action_dim": action_dim, "condition_extra": condition_extra,
-            "agent": agent.trainable_state()})
+            # The run's thread count (its profile's, or its share of a sweep's cores): `bench eval` reuses it.
+            "torch_threads": torch.get_num_threads(), "agent": agent.trainable_state()})
         return self.key.checkpoint
 
     def clear_partial(self) -> None:

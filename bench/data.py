@@ -136,14 +136,14 @@ def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def _static_features(encoder, condition, raw: torch.Tensor, cache: DiskCache, prepared_key: dict,
-                     label: str = "", device: str = "cpu") -> torch.Tensor:
+                     label: str = "", device: str = "cpu", prepared_like: dict | None = None) -> torch.Tensor:
     """Features of every frame for a frozen encoder and a static condition.  When the encoder caches its
     ``prepare`` stage and the condition ignores frames, the cached stage feeds ``features`` directly."""
     if not getattr(encoder, "caches_prepared", False) or (condition is not None and condition.prepare(raw[:1]) is not None):
         return _chunked(lambda x: frame_features(encoder, condition, x), raw, progress=label, device=device)
     prepared = cache.get_or_compute_tensor(prepared_key,
                                            lambda: _chunked(encoder.prepare, raw, progress=label, device=device),
-                                           shape=(len(raw), ...))
+                                           **(prepared_like or {"shape": (len(raw), ...)}))
     context = condition(None, 1) if condition is not None else None
     return _chunked(lambda p: encoder.features(p, context), prepared, progress=label, device=device)
 
@@ -170,22 +170,25 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     learnable = trains_upstream(encoder, condition)
     device = cfg.profile.device
     with torch.no_grad():
-        probe = frame_features(encoder, condition, to_device(raw[:1], device))
+        first = to_device(raw[:1], device)
+        probe, prepared = frame_features(encoder, condition, first), encoder.prepare(first)
+        cond_prepared = condition.prepare(first) if condition is not None else None
     shape = tuple(probe.shape[1:])
-    rows = (len(raw), ...)  # what every per-frame cache entry must have (a wrong one is recomputed)
+    # What each cache entry must be, from one frame computed here (a wrong entry is set aside and recomputed).
+    like = lambda t: {"shape": (len(raw), *t.shape[1:]), "dtype": t.dtype}  # noqa: E731
     if learnable:
         enc_inputs = cache.get_or_compute_tensor(
-            prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label, device=device), shape=rows)
-        if condition is not None and condition.prepare(raw[:1]) is not None:
+            prepared_key, lambda: _chunked(encoder.prepare, raw, progress=label, device=device), **like(prepared))
+        if cond_prepared is not None:
             cond_key = condition_prepare_key(cfg, condition, frames_id, raw[:1])
             cond_inputs = cache.get_or_compute_tensor(
-                cond_key, lambda: _chunked(condition.prepare, raw, progress=label, device=device), shape=rows)
+                cond_key, lambda: _chunked(condition.prepare, raw, progress=label, device=device), **like(cond_prepared))
     else:
         ctx_key = condition_key(condition, raw[:1]) if condition is not None else None
         enc_inputs = cache.get_or_compute_tensor(
             {**base_key, "stage": "features", "condition": ctx_key},
-            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label, device),
-            shape=(len(raw), *shape), dtype=probe.dtype)
+            lambda: _static_features(encoder, condition, raw, cache, prepared_key, label, device, like(prepared)),
+            **like(probe))
     obs = np.concatenate([e.obs for e in demos.episodes])
     proprio = torch.from_numpy(obs[:, : cfg.task.proprio_dim]).float()
     actions = torch.from_numpy(np.concatenate([e.actions for e in demos.episodes])).float()

@@ -63,7 +63,8 @@ class EnvPool:
 
     Making one with its first frame's renderer costs 0.2-1.2 s (LIBERO: about 5 s), where a reset costs
     milliseconds; a used simulator reset from a seed runs the same episode, frame for frame, as a fresh one
-    (tests/test_suites.py), so keeping them changes no result."""
+    (tests/test_suites.py), so keeping them changes no result.  The price is memory held through training:
+    a batch of 5 holds about 80 MB on DMC, 0.5 GB on Adroit, 0.8 GB on MetaWorld, 2.1 GB on LIBERO."""
 
     def __init__(self, task):
         self.task = task

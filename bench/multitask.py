@@ -135,35 +135,30 @@ class MultiTaskEvaluator:
     of each task with the shared encoder and policy and that task's condition; episodes carry ``task``."""
 
     def __init__(self, agent, members: list, conditions: list, progress: bool = False):
-        from bench.evaluate import EnvPool
-
         self.agent, self.members, self.conditions, self.progress = agent, members, conditions, progress
         self.last_ms_per_frame = float("nan")
-        self.pools = [EnvPool(sub.task) for sub in members]  # each task's simulators, kept for the run
 
     def __call__(self, episodes: int, video_episodes: int = 0) -> list[dict]:
         from bench.evaluate import Evaluator
         from bench.policy import Agent
 
         out, ms = [], []
-        for sub, cond, pool in zip(self.members, self.conditions, self.pools):
+        # One member's simulators at a time, made for its evaluation and closed after it: kept for the
+        # run, three LIBERO tasks' would hold about 6 GB (2.1 GB a batch of 5) through training.
+        for sub, cond in zip(self.members, self.conditions):
             view = Agent(self.agent.encoder, cond, self.agent.policy, precision=self.agent.precision)
-            with Evaluator(view, sub, None, 1, progress=self.progress, envs=pool) as ev:
+            with Evaluator(view, sub, None, 1, progress=self.progress) as ev:
                 eps = ev(episodes, video_episodes)
             out += [{"task": sub.task.name, **e} for e in eps]
             ms.append(ev.last_ms_per_frame)
         self.last_ms_per_frame = float(np.mean(ms))
         return out
 
-    def close(self) -> None:
-        for pool in self.pools:
-            pool.close()
-
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self.close()
+        pass
 
 
 def task_means(episodes: list[dict], tasks: list[str]) -> dict[str, float]:

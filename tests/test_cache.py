@@ -68,6 +68,29 @@ def test_sd_methods_share_the_cached_vae_latents(tmp_path):
     assert not torch.allclose(outs["scr"], outs["text-simple"])  # the condition still matters
 
 
+def test_vae_latents_of_another_dtype_are_recomputed_not_built_on(tmp_path, capsys):
+    """The shared VAE stage is checked as the features are: float16 latents (a cache copied from another
+    precision) would make features that look right and give another result."""
+    from bench.build import build_condition, build_encoder, resolve_run
+    from bench.data import _static_features
+
+    frames = torch.randint(0, 256, (5, 64, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    cfg = resolve_run("hammer", "scr", 0, "tiny")
+    encoder = build_encoder(cfg)
+    condition = build_condition(cfg, encoder, lambda: frames, cache_dir=str(tmp_path / "cond"))
+    cache = DiskCache("features", root=tmp_path)
+    key = {"frames": "synthetic", "stage": "encoder.prepare"}
+    with torch.no_grad():
+        first = encoder.prepare(frames[:1])
+    like = {"shape": (5, *first.shape[1:]), "dtype": first.dtype}
+    clean = _static_features(encoder, condition, frames, cache, key, prepared_like=like)
+    path = cache.path(key, ".pt")
+    torch.save(torch.load(path, weights_only=True).half(), path)
+    again = DiskCache("features", root=tmp_path)
+    assert torch.equal(_static_features(encoder, condition, frames, again, key, prepared_like=like), clean)
+    assert again.healed == [str(path)] and "has dtype torch.float16" in capsys.readouterr().err
+
+
 def test_an_unreadable_entry_is_set_aside_reported_and_recomputed(tmp_path, capsys):
     cache = DiskCache("t", root=tmp_path)
     arr = cache.get_or_compute_array({"k": 1}, lambda: np.arange(1000, dtype=np.int64))

@@ -156,6 +156,28 @@ def test_bench_eval_evaluates_with_the_profiles_threads(oracle_record, monkeypat
     assert out["per_episode"] == [e["metric"] for e in rec["evaluations"][-1]["episodes"]]
 
 
+def test_bench_eval_reuses_the_runs_own_threads_where_the_profile_leaves_them(tmp_path, monkeypatch, capsys):
+    """profile.torch_threads 0 (the paper's) leaves the count to the machine or a sweep's share of it: the
+    checkpoint keeps the count the run had."""
+    import torch
+
+    from bench import cli
+    from bench.evaluate import Evaluator
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        rec = run_one("drawer-open", "state-oracle", 0, "tiny", {**SMALL, "profile.torch_threads": 0}, tmp_path)
+        seen = []
+        call = Evaluator.__call__
+        monkeypatch.setattr(Evaluator, "__call__", lambda self, *a, **k: seen.append(torch.get_num_threads()) or call(self, *a, **k))
+        torch.set_num_threads(1)
+        assert cli.main(["--quiet", "eval", "--run", rec["_path"]]) == 0
+    finally:
+        torch.set_num_threads(before)
+    assert rec["torch_threads"] == 2 and seen == [2]
+
+
 def test_an_evaluator_keeps_its_simulators_and_they_change_no_result(oracle_record, monkeypatch):
     from bench.commands.eval import load_saved_agent
     from bench.evaluate import Evaluator, run_episodes

@@ -259,7 +259,9 @@ def test_an_unusable_demo_resume_point_is_set_aside_and_generation_starts_over(t
     final.with_suffix(".json").unlink()
     capsys.readouterr()
     r = generate_task(name, 3, progress=False)  # resumed on the stale json, seed 1 would run twice
-    assert r["episodes"] == 3 and [e.seed for e in DemoSet.load(final).episodes] == [0, 1, 2]
+    regenerated = DemoSet.load(final)
+    assert r["episodes"] == 3 and [e.seed for e in regenerated.episodes] == [0, 1, 2]
+    assert [e["seed"] for e in regenerated.meta["episode_log"]] == [0, 1, 2], "the log starts over too"
     err = capsys.readouterr().err
     assert "unusable resume point" in err and "do not match the checksum" in err
     assert len(list(tmp_path.glob(f"{name}.partial.npz.corrupt-*"))) == 1 and not partial.exists()
@@ -268,6 +270,10 @@ def test_an_unusable_demo_resume_point_is_set_aside_and_generation_starts_over(t
     with pytest.raises(UserError, match="holds a list") as e:
         DemoSet.load(final)
     assert f"bench demos --task {name} --force" in e.value.fix
+    from bench.cli import main
+
+    assert main(["demos", "--task", name, "--count", "3", "--workers", "1"]) == 2  # one error, no traceback
+    assert "holds a list" in capsys.readouterr().err
     final.with_suffix(".json").unlink()
     with pytest.raises(UserError, match=f"no {name}.json beside them"):
         DemoSet.load(final)

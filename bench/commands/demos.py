@@ -85,7 +85,11 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
         for p in (final, final.with_suffix(".json"), partial, partial.with_suffix(".json"), log_path):
             if p.exists():
                 p.unlink()
-    log: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
+    try:  # the per-episode log (seconds, qualities): informative only, so an unreadable one starts afresh
+        log: list = json.loads(log_path.read_text()) if log_path.exists() else []
+    except ValueError:
+        log = []
+    log = log if isinstance(log, list) else []
     if final.exists() and not partial.exists():
         have = DemoSet.load(final)
         check_action_noise(name, have.meta, action_noise)
@@ -100,10 +104,12 @@ def generate_task(name: str, count: int, force: bool = False, start_seed: int = 
         write_json(log_path, log)
     done = 0
     prev = resume_point(partial)  # an unusable one is set aside here, before the progress bar counts it
+    # A kill between an episode's log entry and its save: that seed runs again, log it once.  With no
+    # usable resume point generation starts over, and so does the log.
+    next_seed = int(prev.meta["next_seed"]) if prev is not None else start_seed
+    log = [e for e in log if isinstance(e, dict) and start_seed <= e.get("seed", -1) < next_seed]
     if prev is not None:
         done = len(prev.episodes)
-        # A kill between an episode's log entry and its save: that seed runs again, log it once.
-        log = [e for e in log if e["seed"] < int(prev.meta.get("next_seed", start_seed))]
     bar = Progress(f"{name:22s}", total=count, unit="demo", initial=done, position=position, leave=True,
                    disable=not progress)
     t_last = [time.time()]
@@ -178,7 +184,8 @@ def _check_stored_noise(specs, action_noise: float) -> None:
                     stored = json.loads(meta.read_text())
                 except ValueError:
                     continue  # an unreadable set is reported by the loader, with its fix
-                check_action_noise(spec.name, stored, action_noise)
+                if isinstance(stored, dict):  # anything else: the loader reports it, with its fix
+                    check_action_noise(spec.name, stored, action_noise)
                 break
 
 

@@ -142,9 +142,11 @@ def run(args) -> int:
         _check_video(args.video, episodes, given=False)
     from bench.runner import torch_threads
 
-    # The profile's thread count, as `bench run` uses: kernels split over other thread counts round
-    # differently, and behaviour cloning amplifies that into other episodes.
-    with torch_threads(cfg.profile.torch_threads), Evaluator(agent, cfg, spec, args.workers) as evaluator:
+    # The run's own thread count (its profile's; a run of a profile that leaves it to the machine saved
+    # its count in the checkpoint): kernels split over other counts round differently, and behaviour
+    # cloning amplifies that into other episodes.
+    threads = cfg.profile.torch_threads or int(ck.get("torch_threads") or 0)
+    with torch_threads(threads), Evaluator(agent, cfg, spec, args.workers) as evaluator:
         eps = evaluator(episodes, args.video)
     for ep in eps:
         frames = ep.pop("_video", None)
