@@ -164,14 +164,12 @@ def _worker_run(state: dict, seeds: list[int], video_episodes: int) -> list[dict
 
 class Evaluator:
     """Evaluates the live agent; with ``workers`` > 1, in a pool of spawned processes kept for the run.
-    Inline episodes run on ``envs`` (the evaluator's own simulators when None, closed with it)."""
+    Inline episodes run on the evaluator's own simulators (``envs``), closed with it."""
 
-    def __init__(self, agent, cfg, agent_spec: AgentSpec | None = None, workers: int = 1, progress: bool = False,
-                 envs: EnvPool | None = None):
+    def __init__(self, agent, cfg, agent_spec: AgentSpec | None = None, workers: int = 1, progress: bool = False):
         self.agent, self.cfg, self.workers = agent, cfg, max(1, int(workers))
         self.progress = progress
-        self._own_envs = envs is None
-        self.envs = EnvPool(cfg.task) if envs is None else envs
+        self.envs = EnvPool(cfg.task)
         self.last_ms_per_frame = float("nan")
         self._spec = agent_spec
         self._pool: cf.ProcessPoolExecutor | None = None
@@ -208,8 +206,7 @@ class Evaluator:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
-        if self._own_envs:
-            self.envs.close()
+        self.envs.close()
 
     def __enter__(self):
         return self
