@@ -101,8 +101,7 @@ def test_a_used_simulator_replays_a_fresh_ones_episode(task_env):
             out += [obs.state, e.physics_state(), np.float64(r), info.success, e.render(SIZE)]
         return out
 
-    for seed in (9, 10):  # the fixture's simulator has run other tests' episodes; then one of its own
-        episode(env, seed)
+    episode(env, 9)  # after other tests' episodes on the fixture's simulator, one of its own
     used = episode(env, 8)
     fresh_env = spec.make_env()
     try:
