@@ -111,8 +111,9 @@ def mismatch(value, kind: type, shape: tuple | None, dtype) -> str | None:
         return f"holds a {type(value).__name__}, not a {kind.__name__}"
     got = tuple(value.shape)
     if shape is not None:
-        fixed = shape[:-1] if shape and shape[-1] is Ellipsis else shape
-        ok = len(got) >= len(fixed) if len(fixed) < len(shape) else len(got) == len(fixed)
+        open_end = bool(shape) and shape[-1] is Ellipsis
+        fixed = shape[:-1] if open_end else shape
+        ok = len(got) >= len(fixed) if open_end else len(got) == len(fixed)
         if not ok or any(want is not None and want != g for want, g in zip(fixed, got)):
             said = ", ".join("any" if w is None else "..." if w is Ellipsis else str(w) for w in shape)
             return f"has shape {got}, where ({said}) is expected"

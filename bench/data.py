@@ -128,10 +128,18 @@ def condition_prepare_key(cfg, condition, frames_id: dict, probe: torch.Tensor) 
 
 def frame_features(encoder, condition, raw: torch.Tensor) -> torch.Tensor:
     """Feature maps of raw inputs (frames or states), conditioned when the encoder takes a context."""
-    context = None
+    return frame_stages(encoder, condition, raw)[2]
+
+
+def frame_stages(encoder, condition, raw: torch.Tensor) -> tuple:
+    """(encoder's prepared inputs, condition's prepared inputs or None, features): what ``frame_features``
+    computes, with the stages the cache keeps."""
+    prepared = encoder.prepare(raw)
+    cond_prepared, context = None, None
     if condition is not None:
-        context = condition(condition.prepare(raw), raw.shape[0])
-    return encoder.features(encoder.prepare(raw), context)
+        cond_prepared = condition.prepare(raw)
+        context = condition(cond_prepared, raw.shape[0])
+    return prepared, cond_prepared, encoder.features(prepared, context)
 
 
 @torch.no_grad()
@@ -170,9 +178,7 @@ def build_tensors(cfg, demos: DemoSet, encoder, condition, progress: bool = Fals
     learnable = trains_upstream(encoder, condition)
     device = cfg.profile.device
     with torch.no_grad():
-        first = to_device(raw[:1], device)
-        probe, prepared = frame_features(encoder, condition, first), encoder.prepare(first)
-        cond_prepared = condition.prepare(first) if condition is not None else None
+        prepared, cond_prepared, probe = frame_stages(encoder, condition, to_device(raw[:1], device))
     shape = tuple(probe.shape[1:])
     # What each cache entry must be, from one frame computed here (a wrong entry is set aside and recomputed).
     like = lambda t: {"shape": (len(raw), *t.shape[1:]), "dtype": t.dtype}  # noqa: E731

@@ -48,8 +48,12 @@ def record_path(results_dir: str | Path, profile: str, suite: str, task: str, me
     return Path(results_dir) / "runs" / profile / suite / task / method / f"seed{seed}.json"
 
 
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    return _number(x) and math.isfinite(x)
 
 
 def _evaluation_ok(ev) -> bool:
@@ -59,19 +63,15 @@ def _evaluation_ok(ev) -> bool:
             and all(isinstance(e, dict) and _finite(e.get("metric")) for e in ev["episodes"]))
 
 
-def _numbers(values, finite: bool) -> bool:
-    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and (not finite or math.isfinite(x))
-               for x in values)
-
-
 def _inner_problems(record: dict[str, Any]) -> list[str]:
     """The numbers reports and figures add up inside the optional objects (``timings``, ``train.loss``)."""
     problems = []
     timings, train = record.get("timings"), record.get("train")
-    if isinstance(timings, dict) and not _numbers([v for v in timings.values() if v is not None], finite=False):
+    if isinstance(timings, dict) and not all(_number(v) for v in timings.values() if v is not None):
         problems.append("every 'timings' value is a number")
+    each = _finite if record.get("status") == "ok" else _number
     if isinstance(train, dict) and "loss" in train and not (
-            isinstance(train["loss"], list) and _numbers(train["loss"], finite=record.get("status") == "ok")):
+            isinstance(train["loss"], list) and all(each(x) for x in train["loss"])):
         problems.append("'train.loss' is a list of numbers (finite in an ok record)")
     return problems
 

@@ -489,16 +489,17 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
             log(estimate(p.runs).line(jobs or available_cores()))
         return Summary(names, launcher, profile, seeds, tuple(skipped), p.unavailable, time.time() - t0,
                        p.invalid, would_run=p.runs, dry_run=True, labels=labels)
+    configs = [spec.config() for spec in p.runs]
     if p.runs:
         from bench.io import check_writable_dir
         from bench.runkey import RunKey
 
         check_writable_dir(results_dir, "--results-dir")
-        for spec in p.runs:  # a file where a run's folders go: refused now, not after that run's work
-            RunKey.of(spec.config(), results_dir).check_outputs()
+        for cfg in configs:  # a file where a run's folders go: refused now, not after that run's work
+            RunKey.of(cfg, results_dir).check_outputs()
     jobs = jobs or available_cores()
     # A profile's own torch_threads wins over the share of the cores (bench.runner.torch_threads).
-    threads = sorted({spec.config().profile.torch_threads or threads_per_job(jobs) for spec in p.runs}) or [threads_per_job(jobs)]
+    threads = sorted({cfg.profile.torch_threads or threads_per_job(jobs) for cfg in configs}) or [threads_per_job(jobs)]
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
         + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {'/'.join(map(str, threads))} "
            f"thread{'s' if threads != [1] else ''}" if launcher == "local" else ""))
