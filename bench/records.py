@@ -19,6 +19,9 @@ through ``profile_records``.  Schema (version 1):
     timings       {"seconds_total", "seconds_features", "seconds_train", "seconds_eval"}
     versions      package versions; git_commit; machine
     error         {"type", "message", "traceback"} when status is "failed"
+
+An ok record's numbers must agree (``validate``): every metric in [0, 100], each evaluation's mean the mean of
+its episodes (of its tasks' means for a multi-task run), ``best`` and ``best_epoch`` the first best evaluation's.
 """
 from __future__ import annotations
 
@@ -41,6 +44,9 @@ OPTIONAL = {"method_spec": dict, "config": dict, "overrides": dict, "train": dic
             "machine": dict, "error": dict}
 #: A run's own record file; other ``seed*.json`` files beside it are stray copies.
 OWN_NAME = re.compile(r"seed(\d+)\.json")
+#: Every metric is a percentage: success rates, and DMC's normalised score (return / 10 over 1000 steps of
+#: rewards in [0, 1]; 100 x return / steps on a capped episode).
+METRIC_RANGE = (0.0, 100.0)
 PROTOCOL_KEYS = ("demos", "epochs", "eval_every", "eval_episodes", "metric_rule", "camera", "image_size", "history")
 
 
@@ -76,6 +82,37 @@ def _inner_problems(record: dict[str, Any]) -> list[str]:
     return problems
 
 
+def _expected_mean(ev: dict) -> float:
+    """A multi-task evaluation's mean is over its tasks' means (``tasks``), any other over its episodes."""
+    tasks = ev.get("tasks")
+    if isinstance(tasks, dict) and tasks and all(_finite(v) for v in tasks.values()):
+        return sum(tasks.values()) / len(tasks)
+    return sum(e["metric"] for e in ev["episodes"]) / len(ev["episodes"])
+
+
+def _consistency_problems(record: dict[str, Any]) -> list[str]:
+    """An ok record's numbers must agree with each other: tables read ``best``, figures the evaluations, and a
+    record edited by hand or cut by a bad merge must not put a number in a table that its episodes deny."""
+    evaluations = record["evaluations"]
+    if not evaluations:
+        return ["an ok record has at least one evaluation"]
+    problems = []
+    metrics = [e["metric"] for ev in evaluations for e in ev["episodes"]]
+    if not all(METRIC_RANGE[0] <= m <= METRIC_RANGE[1] for m in metrics + [record["best"]]):
+        problems.append(f"every metric and 'best' lie in {list(METRIC_RANGE)} (a success rate in %, DMC's return / 10)")
+    wrong = [ev["epoch"] for ev in evaluations
+             if ev["episodes"] and not math.isclose(ev["mean"], _expected_mean(ev), rel_tol=1e-9, abs_tol=1e-9)]
+    if wrong:
+        problems.append(f"the evaluation mean at epoch {wrong[0]} is not the mean of its episodes")
+    top = max(evaluations, key=lambda ev: ev["mean"])  # the first best, as the runner picks it
+    if not math.isclose(record["best"], top["mean"], rel_tol=1e-9, abs_tol=1e-9):
+        problems.append(f"'best' {record['best']} is not the best evaluation's mean ({top['mean']} at epoch "
+                        f"{top['epoch']})")
+    elif record.get("best_epoch") is not None and record["best_epoch"] != top["epoch"]:
+        problems.append(f"'best_epoch' {record['best_epoch']} is not the best evaluation's epoch ({top['epoch']})")
+    return problems
+
+
 def validate(record: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(record, dict):
         raise UserError(f"a record is a JSON object, not {type(record).__name__}", "delete it and rerun that run")
@@ -105,6 +142,8 @@ def validate(record: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(evaluations, list) or not all(_evaluation_ok(ev) for ev in evaluations):
             problems.append("every evaluation is an object with an integer epoch, a finite mean and a list of "
                             "episode objects, each with a finite metric")
+        elif _finite(record.get("best")):
+            problems += _consistency_problems(record)
     if record.get("status") == "failed" and not isinstance(record.get("error"), dict):
         problems.append("a failed record needs an 'error' object")
     if problems:

@@ -6,16 +6,21 @@ from bench.errors import UserError
 from bench.records import iter_records, read_record, record_path, validate, write_record
 
 
+EVALUATIONS = [{"epoch": 1, "mean": 60.0, "episodes": [{"seed": 1, "metric": 60.0}]},
+               {"epoch": 2, "mean": 80.0, "episodes": [{"seed": 1, "metric": 80.0}]}]
+
+
 def make_record(**kw):
     rec = {
         "schema": 1, "status": "ok", "best": 80.0, "task": "hammer", "suite": "metaworld", "method": "scr",
         "seed": 0, "profile": "tiny", "metric": {"name": "success rate (%)", "rule": "..."},
         "protocol": {"demos": 5, "epochs": 2, "eval_every": 1, "eval_episodes": 2, "metric_rule": "...",
                      "camera": "corner", "image_size": 64, "history": 3},
-        "evaluations": [{"epoch": 1, "mean": 60.0, "episodes": [{"seed": 1, "metric": 60.0}]},
-                        {"epoch": 2, "mean": 80.0, "episodes": [{"seed": 1, "metric": 80.0}]}],
+        "evaluations": EVALUATIONS,
         "versions": {"mujoco": "3.3.0"}, "git_commit": "abc",
     }
+    if isinstance(kw.get("best"), float) and "evaluations" not in kw:  # a record that agrees with its best
+        rec["evaluations"] = [{"epoch": 1, "mean": kw["best"], "episodes": [{"seed": 1, "metric": kw["best"]}]}]
     rec.update(kw)
     return rec
 
@@ -44,11 +49,24 @@ def test_round_trip(tmp_path):
     ({"train": {"loss": ["x"]}}, "'train.loss' is a list of numbers"),
     ({"train": {"loss": 0.5}}, "'train.loss' is a list of numbers"),
     ({"train": {"loss": [0.5, float("nan")]}}, "finite in an ok record"),
+    # the numbers must agree: a hand-edited best, a cut evaluation, a metric off its scale
+    ({"best": 90.0, "evaluations": EVALUATIONS}, "'best' 90.0 is not the best evaluation's mean (80.0 at epoch 2)"),
+    ({"best_epoch": 1}, "'best_epoch' 1 is not the best evaluation's epoch (2)"),
+    ({"evaluations": []}, "at least one evaluation"),
+    ({"evaluations": [{"epoch": 1, "mean": 80.0, "episodes": [{"seed": 1, "metric": 60.0}]}]},
+     "the evaluation mean at epoch 1 is not the mean of its episodes"),
+    ({"best": 800.0}, "lie in [0.0, 100.0]"),
 ])
 def test_schema_rejects_bad_records(broken, expect):
     with pytest.raises(UserError) as e:
         validate(make_record(**broken))
     assert expect in e.value.problem
+
+
+def test_a_consistent_record_passes_with_its_first_best_and_a_rounded_mean():
+    evs = [{"epoch": 1, "mean": 100 / 3, "episodes": [{"metric": m} for m in (100.0, 0.0, 0.0)]},
+           {"epoch": 2, "mean": 100 / 3, "episodes": [{"metric": m} for m in (0.0, 100.0, 0.0)]}]
+    assert validate(make_record(best=100 / 3, best_epoch=1, evaluations=evs))["best"] == 100 / 3
 
 
 def test_a_failed_records_loss_may_end_non_finite():
