@@ -136,14 +136,26 @@ def _grid_section(grid, frame: pd.DataFrame, results_dir: Path, profile: str, fi
     return "\n".join(parts)
 
 
-def _probe_section(results_dir: Path) -> str:
-    folder = results_dir / PROBE_DIR
-    if not folder.is_dir():
+def _probe_section(results_dir: Path, files: Path) -> str:
+    """The probe's tables and figures: ``results/probe`` (every encoder) and each of its sub-probes
+    (``results/probe/<rows>``: the twins over seeds, Theia's teachers), figures copied beside the page."""
+    root = results_dir / PROBE_DIR
+    if not root.is_dir():
         return ""
     parts = []
+    for folder in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:
+        parts += _probe_folder(folder, root, files)
+    if not parts:
+        return ""
+    return "\n".join(['<h2 id="probe">Probe</h2>', f'<p class="note">From {html.escape(str(root))}.</p>'] + parts)
+
+
+def _probe_folder(folder: Path, root: Path, files: Path) -> list[str]:
+    name = "" if folder == root else f"{folder.name}/"
+    parts = []
     md = {p.stem: p for p in sorted(folder.glob("*.md"))}
-    for stem, path in md.items():
-        parts += [f"<h3>{html.escape(path.name)}</h3>", markdown_html(path.read_text())]
+    for path in md.values():
+        parts += [f"<h3>{html.escape(name + path.name)}</h3>", markdown_html(path.read_text())]
     for path in sorted(folder.glob("*.csv")):
         if path.stem in md:  # the same table, already shown formatted
             continue
@@ -152,10 +164,16 @@ def _probe_section(results_dir: Path) -> str:
         except (OSError, ValueError, pd.errors.ParserError) as e:
             parts.append(f'<p class="warn">{html.escape(path.name)}: unreadable ({html.escape(str(e))})</p>')
             continue
-        parts += [f"<h3>{html.escape(path.name)}</h3>", frame_html(df)]
-    if not parts:
-        return ""
-    return "\n".join(['<h2 id="probe">Probe</h2>', f'<p class="note">From {html.escape(str(folder))}.</p>'] + parts)
+        parts += [f"<h3>{html.escape(name + path.name)}</h3>", frame_html(df)]
+    images = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if images:
+        target = files / "probe" / folder.relative_to(root)
+        target.mkdir(parents=True, exist_ok=True)
+        for path in images:
+            shutil.copyfile(path, target / path.name)
+            src = "/".join([files.name, "probe", *folder.relative_to(root).parts, path.name])
+            parts.append(_figure(src, f"probe {name}{path.name}"))
+    return parts
 
 
 def _attention_images(results_dir: Path, profile: str) -> list[Path]:
@@ -258,7 +276,7 @@ def build_report(results_dir: str | Path = "results", profile: str = "tiny", out
         sections.append(_grid_section(grid, sub, results_dir, profile, files))
         toc.append((grid.name, f"{grid.name} ({grid.paper_table})"))
     for key, title, text in (("figures", "Figures", _figures_section(results_dir, profile, files)),
-                             ("probe", "Probe", _probe_section(results_dir)),
+                             ("probe", "Probe", _probe_section(results_dir, files)),
                              ("attention", "Attention", _attention_section(results_dir, profile, files))):
         if text:
             sections.append(text)

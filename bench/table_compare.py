@@ -2,7 +2,8 @@
 in the measured 95% CI, as Markdown, LaTeX and CSV (``<grid>-vs-paper``).
 
 The paper's numbers come only from ``results/paper`` (``bench.paper``).  "Paper in CI" is answered only
-where the CI is at most ``MAX_CI_WIDTH`` wide: a wider interval contains almost anything.
+where the CI is narrower than ``MAX_CI_WIDTH``: a wider interval contains almost anything.  Nor where it has
+no width: every outcome was the same (ten successes out of ten), and a bootstrap shows no uncertainty there.
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def paper_numbers(grid: Grid, directory: str | Path | None = None) -> pd.DataFra
 def compare_frame(table: Table, directory: str | Path | None = None,
                   max_ci_width: float = MAX_CI_WIDTH) -> pd.DataFrame:
     """Measured vs paper per (method, column), with measured - paper and whether the paper's mean lies in
-    the measured 95% CI (only where that CI is at most ``max_ci_width`` wide).  Parameter columns
+    the measured 95% CI (only where that CI is narrower than ``max_ci_width`` and not of zero width).  Parameter columns
     (learnable, total_params, latency_ms) compare medians."""
     paper = paper_numbers(table.grid, directory)
     measured = table.cells[["method", "column", "mean", "std", "n", "ci_low", "ci_high"]].copy()
@@ -59,10 +60,12 @@ def compare_frame(table: Table, directory: str | Path | None = None,
     df = paper.merge(measured, on=["method", "column"], how="left")
     df["diff"] = df["mean"] - df["paper_mean"]
     df["ci_width"] = df["ci_high"] - df["ci_low"]
-    df["ci_too_wide"] = df["ci_width"] > max_ci_width
-    # Answered only where the CI is narrow enough to say something (None: no CI, or too wide).
-    df["paper_in_ci"] = [(lo <= p <= hi) if not (math.isnan(lo) or math.isnan(hi) or wide) else None
-                         for p, lo, hi, wide in zip(df["paper_mean"], df["ci_low"], df["ci_high"], df["ci_too_wide"])]
+    df["ci_too_wide"] = df["ci_width"] >= max_ci_width
+    df["ci_zero_width"] = df["ci_width"] == 0
+    # Answered only where the CI is narrow enough to say something and has a width at all (None otherwise).
+    df["paper_in_ci"] = [(lo <= p <= hi) if not (math.isnan(lo) or math.isnan(hi) or wide or flat) else None
+                         for p, lo, hi, wide, flat in zip(df["paper_mean"], df["ci_low"], df["ci_high"],
+                                                          df["ci_too_wide"], df["ci_zero_width"])]
     labels = {c.key: f"{c.group} {'mean' if c.is_mean else c.label}" for c in table.columns}
     labels.update(learnable="# learnable params", total_params="# params", latency_ms="latency (ms)")
     df.insert(1, "row_label", [table.grid.row(m).label for m in df["method"]])
@@ -98,21 +101,24 @@ def compare_markdown(table: Table, directory: str | Path | None = None) -> str:
              "|:--|:--|--:|--:|--:|--:|:-:|"]
     for r in df.itertuples():
         diff, ci = _diff_ci(r, DASH)
-        inside = _inside(r.paper_in_ci, r.ci_too_wide)
+        inside = _inside(r)
         lines.append(f"| {r.row_label} | {r.column_label} | {_fmt(r.measured_mean, r.measured_std, r.column)} | "
                      f"{_fmt(r.paper_mean, r.paper_std, r.column)} | {diff} | {ci} | {inside} |")
     return "\n".join(lines) + "\n"
 
 
 def _ci_rule() -> str:
-    return (f"paper in CI: whether the paper's mean lies inside our 95% CI, answered only where that CI is at "
-            f"most {MAX_CI_WIDTH:g} points wide (else \"CI too wide\").")
+    return (f"paper in CI: whether the paper's mean lies inside our 95% CI, answered only where that CI is "
+            f"narrower than {MAX_CI_WIDTH:g} points (else \"CI too wide\") and not of zero width (\"all "
+            f"outcomes equal\": every episode of every seed scored the same, so the bootstrap shows no uncertainty).")
 
 
-def _inside(paper_in_ci, too_wide) -> str:
-    if too_wide is not None and bool(too_wide):
+def _inside(r) -> str:
+    if bool(r.ci_too_wide):
         return "CI too wide"
-    return DASH if paper_in_ci is None else ("yes" if paper_in_ci else "no")
+    if bool(r.ci_zero_width):
+        return "all outcomes equal"
+    return DASH if r.paper_in_ci is None else ("yes" if r.paper_in_ci else "no")
 
 
 def compare_latex(table: Table, directory: str | Path | None = None) -> str:
@@ -130,7 +136,7 @@ def compare_latex(table: Table, directory: str | Path | None = None) -> str:
         diff, ci = _diff_ci(r, "--")
         out.append("    " + " & ".join(tex_escape(x) for x in (
             r.row_label, r.column_label, _fmt(r.measured_mean, r.measured_std, r.column),
-            _fmt(r.paper_mean, r.paper_std, r.column), diff, ci, _inside(r.paper_in_ci, r.ci_too_wide)))
+            _fmt(r.paper_mean, r.paper_std, r.column), diff, ci, _inside(r)))
                    + " \\\\")
     out += ["    \\bottomrule", "  \\end{tabular}}", "\\end{table}"]
     return "\n".join(out) + "\n"

@@ -31,6 +31,11 @@ RECORD_COLUMNS = ("task", "suite", "method", "seed", "profile", "status", "best"
 REFERENCE = "scr"
 
 
+def fmt_num(x: float) -> str:
+    """A score as printed: one decimal.  Bold is decided on this text, so it lives with the data."""
+    return f"{x:.1f}"
+
+
 def output_dir(results_dir: str | Path, profile: str) -> Path:
     """Where a profile's rendered tables and figures live: ``results/tables/<profile>/``."""
     return Path(results_dir) / "tables" / profile
@@ -182,7 +187,8 @@ def build_table(grid: Grid, results_dir: str | Path = "results", profile: str = 
     cells = pd.DataFrame(rows)
     cells["bold"] = False
     for key, sub in cells.groupby("column", sort=False):
-        shown = sub["mean"].round(1)
+        # Compared as printed: pandas' round(1) takes 0.35 to 0.4 where "%.1f" prints 0.3 (binary 0.35 is below).
+        shown = sub["mean"].map(lambda x: x if math.isnan(x) else float(fmt_num(x)))
         # Bold only a best that is unique as printed: best of one value is no comparison, and a tie
         # (a column of 0.0) would mark the column, not a method.
         if shown.notna().sum() >= 2 and (shown == shown.max()).sum() == 1:

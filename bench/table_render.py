@@ -16,7 +16,7 @@ from typing import Any
 import pandas as pd
 
 from bench.grids import Grid
-from bench.table_model import REFERENCE, Column, Table
+from bench.table_model import REFERENCE, Column, Table, fmt_num
 
 DASH = "\u2013"
 FAILED = "\u2020"
@@ -71,10 +71,6 @@ def _info_cells(table: Table, row) -> list[str]:
 
 
 # --- text pieces -----------------------------------------------------------------------------------------
-def fmt_num(x: float) -> str:
-    """A score as printed: one decimal."""
-    return f"{x:.1f}"
-
 
 def fmt_params(x: float) -> str:
     """A parameter count as the paper prints it: "10.6M", "-" for none learnable, DASH when unknown."""

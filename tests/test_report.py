@@ -58,6 +58,10 @@ def results(tmp_path_factory):
         shutil.copyfile(RUNS / rel, target)
     (root / "probe").mkdir()
     (root / "probe" / "probe.csv").write_text("encoder,task,r2\nsd15,drawer-open,0.42\nclip,drawer-open,0.31\n")
+    _png(root / "probe" / "probe.png")
+    (root / "probe" / "twins").mkdir()  # a sub-probe (`bench probe --out results/probe/twins`)
+    (root / "probe" / "twins" / "probe.md").write_text("| encoder | r2 |\n|--|--|\n| siglip | 0.391 |\n")
+    _png(root / "probe" / "twins" / "probe.png")
     _png(root / "figures" / "attention" / "tiny-drawer-open-orca-seed0.png")
     _png(root / "figures" / "attention" / "paper-pen-orca-seed0.png")  # another profile's: not shown
     _png(root / "figures" / "tiny" / "fig3a.png")
@@ -77,6 +81,8 @@ def test_the_page_holds_every_part(results, page):
     assert "ViT-L/16\u00b9" in text and "the runs used ViT-L/14" in text  # Backbone footnote from records
     assert "not the paper&#x27;s numbers" in text or "not the paper's numbers" in text
     assert "<td>0.42</td>" in text and 'id="probe"' in text
+    assert "twins/probe.md" in text and "<td>0.391</td>" in text  # sub-probes too, with their figures
+    assert 'src="index_files/probe/probe.png"' in text and 'src="index_files/probe/twins/probe.png"' in text
     assert "tiny-drawer-open-orca-seed0.png" in text and "paper-pen-orca-seed0.png" not in text
     assert 'id="figures"' in text and "figures/tiny/fig3a.png" in text and "figures/paper/" not in text
     commit = json.loads((RUNS / COPIED[0]).read_text())["git_commit"]

@@ -51,7 +51,7 @@ def put(root: Path, task: str, method: str, seed: int, best_episodes: list[float
     """An ok record whose best evaluation (epoch 20) has ``best_episodes``; epoch 10 is worse."""
     worse = [min(best_episodes)] * len(best_episodes)
     if np.mean(worse) == np.mean(best_episodes):
-        worse = [x - 1 for x in worse]
+        worse = [max(x - 1, 0) for x in worse]  # metrics stay in [0, 100]; an all-0 best ties its worse
     rec = make_record(task, method, seed, [(10, worse), (20, best_episodes)], **kw)
     write_record(record_path(root, rec["profile"], rec["suite"], task, method, seed), rec)
     return rec
@@ -118,6 +118,14 @@ def test_bold_needs_a_unique_best_at_the_shown_precision(tmp_path):
     t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=100)
     assert t.cells.loc[t.cells["bold"], ["method", "column"]].values.tolist() == [["tadp", "relocate"]]
     assert "only when it is unique at the shown precision (ties: no bold)" in table_render.caption(t)
+
+
+def test_bold_is_decided_on_the_printed_text_not_on_a_rounding_that_prints_otherwise(tmp_path):
+    put(tmp_path, "pen", "scr", 0, [0.35] * 5)  # prints 0.3 (binary 0.35 is just under); pandas rounds it to 0.4
+    put(tmp_path, "pen", "orca", 0, [0.3] * 5)
+    t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=10)
+    assert table_model.fmt_num(0.35) == table_model.fmt_num(0.3) == "0.3"
+    assert not t.cells.loc[t.cells["column"] == "pen", "bold"].any()
 
 
 CLIP_RAN = {"method_spec": {"encoder": "clip", "backbone": "ViT-L/14"},
@@ -212,20 +220,28 @@ def test_paired_bootstrap_pairs_episodes_by_start_seed():
     assert stats.paired_difference([better], [], n_boot=10)["pairs"] == 0
 
 
-def test_paper_in_ci_only_for_narrow_cis(tmp_path):
+def test_paper_in_ci_only_for_narrow_cis_with_a_width(tmp_path):
     for seed in range(3):
-        put(tmp_path, "pen", "scr", seed, [84] * 5)  # narrow: [84, 84]
+        put(tmp_path, "pen", "scr", seed, [80, 84, 88, 84, 84])  # narrow, around the paper's 84.0
         put(tmp_path, "relocate", "scr", seed, [0, 100, 0, 100, 0])  # wide
+        put(tmp_path, "pen", "orca", seed, [100] * 5)  # every outcome the same: the bootstrap's CI has no width
     t = table_model.build_table(GRIDS.get("table2"), tmp_path, "tiny", n_boot=300)
     df = table_compare.compare_frame(t).set_index(["method", "column"])
-    assert df.loc[("scr", "pen"), "paper_in_ci"] == True  # noqa: E712  (paper: 84.0)
+    narrow = df.loc[("scr", "pen")]
+    assert narrow["paper_in_ci"] == True and 0 < narrow["ci_width"] < table_compare.MAX_CI_WIDTH  # noqa: E712
     wide = df.loc[("scr", "relocate")]
     assert wide["ci_too_wide"] and wide["paper_in_ci"] is None and wide["ci_width"] > table_compare.MAX_CI_WIDTH
+    flat = df.loc[("orca", "pen")]
+    assert flat["ci_zero_width"] and flat["paper_in_ci"] is None
     md = table_compare.compare_markdown(t)
-    assert "| SCR | Adroit Relocate |" in md and md.split("| SCR | Adroit Relocate |")[1].splitlines()[0].endswith(
-        "| CI too wide |")
-    assert f"at most {table_compare.MAX_CI_WIDTH:g} points wide" in md
-    assert "CI too wide" in table_compare.compare_latex(t)
+
+    def answer(row):
+        return md.split(row)[1].splitlines()[0].rsplit("|", 2)[1].strip()
+
+    assert answer("| SCR | Adroit Relocate |") == "CI too wide" and answer("| SCR | Adroit Pen |") == "yes"
+    assert answer("| ORCA (Ours) | Adroit Pen |") == "all outcomes equal"
+    assert f"narrower than {table_compare.MAX_CI_WIDTH:g} points" in md and "not of zero width" in md
+    assert "CI too wide" in table_compare.compare_latex(t) and "all outcomes equal" in table_compare.compare_latex(t)
 
 
 def test_runs_with_overrides_are_noted(tmp_path):
