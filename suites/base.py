@@ -198,6 +198,9 @@ class TaskSpec:
 
     name: str
     suite: ClassVar[str] = ""
+    #: Whether a replay's last bits depend on the CPU's float kernels (numpy's BLAS picks AVX-512 or AVX2 code
+    #: by CPU): a controller written in numpy (robosuite's, LIBERO) does; plain MuJoCo suites replay exactly.
+    replay_depends_on_cpu: ClassVar[bool] = False
     #: Control steps per episode.
     horizon: int = 500
     #: Camera name (or id) the frames are rendered from.

@@ -217,6 +217,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
         "rejected": rejected,
         **_noise_meta(action_noise),
         "versions": package_versions(),
+        "float_kernels": float_kernels(),
         "seconds": round(time.time() - t0, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
@@ -263,11 +264,28 @@ def check_action_noise(task: str, meta: dict, action_noise: float) -> None:
                         f"pass --action-noise {had:g} to extend them, or --force to generate the set anew")
 
 
+def float_kernels() -> str:
+    """The vector ISA this machine's float kernels dispatch to (AVX512, AVX2, ...): numpy's BLAS and torch pick
+    their code by CPU, so a replay through numpy math is exact only where this matches the recording's."""
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
+
+
+#: Packages whose version decides a replay: a difference is a drift of the simulator, never excused.
+REPLAY_PACKAGES = ("mujoco", "dm-control", "metaworld", "gymnasium-robotics", "robosuite", "libero", "numpy")
+
+
 def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float = 1e-6) -> dict:
     """Replay each stored seed with the actions it executed (stored labels, plus the re-drawn execution noise
-    of a DART set) and compare the simulator states reached."""
+    of a DART set) and compare the simulator states reached.
+
+    ``ok``: every state within ``atol``.  ``cpu_drift``: not ok, but only because this CPU's float kernels
+    are not the recording machine's, on a task whose replay depends on them (``TaskSpec.replay_depends_on_cpu``),
+    with the checksum and the simulator's package versions equal; ``drift_from`` is the first step past
+    ``atol``.  Demos that record their ``float_kernels`` and match this machine's get no such excuse."""
     env = spec.make_env()
-    worst = 0.0
+    worst, drift_from = 0.0, None
     sigma = float(demos.meta.get("action_noise", 0.0))
     try:
         low, high = env.action_bounds
@@ -275,12 +293,25 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
             env.reset(ep.seed)
             noise = execution_noise(ep.seed, len(ep), np.shape(low), sigma) * (high - low) / 2
             for t in range(len(ep)):
-                worst = max(worst, float(np.max(np.abs(env.physics_state() - ep.states[t]))))
+                err = float(np.max(np.abs(env.physics_state() - ep.states[t])))
+                if err > atol and drift_from is None:
+                    drift_from = t
+                worst = max(worst, err)
                 env.step(executed_action(ep.actions[t], noise[t], low, high) if sigma else ep.actions[t])
     finally:
         env.close()
-    return {"task": spec.name, "max_state_error": worst, "ok": worst <= atol,
-            "checksum_ok": demos.meta.get("checksum") == demos.checksum()}
+    checksum_ok = demos.meta.get("checksum") == demos.checksum()
+    now = package_versions()
+    then = demos.meta.get("versions") or {}
+    # Packages the recording names (older demo files predate robosuite's entry; MetaWorld's never needed it).
+    version_changes = {k: (then[k], now.get(k)) for k in REPLAY_PACKAGES if k in then and then[k] != now.get(k)}
+    recorded = demos.meta.get("float_kernels")
+    ok = worst <= atol
+    cpu_drift = (not ok and type(spec).replay_depends_on_cpu and checksum_ok and not version_changes
+                 and recorded != float_kernels())
+    return {"task": spec.name, "max_state_error": worst, "ok": ok, "checksum_ok": checksum_ok,
+            "drift_from": drift_from, "cpu_drift": cpu_drift, "version_changes": version_changes,
+            "float_kernels": {"recorded": recorded, "here": float_kernels()}}
 
 
 def with_meta(demos: DemoSet, **extra) -> DemoSet:

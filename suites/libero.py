@@ -382,6 +382,8 @@ class WaypointExpert(Expert):
 @dataclass(frozen=True)
 class LiberoTask(TaskSpec):
     suite: ClassVar[str] = "libero"
+    # robosuite's operational-space controller runs in numpy at every substep; grasps amplify its last bits.
+    replay_depends_on_cpu: ClassVar[bool] = True
     #: The BDDL / init-state file stem under libero/libero/{bddl_files,init_files}/libero_10/.
     problem: str = ""
     #: LIBERO's evaluation renders agentview at 128 x 128; frames here come at the profile's image size.

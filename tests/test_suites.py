@@ -351,3 +351,33 @@ def test_dart_demos_store_the_experts_labels_and_replay_with_their_noise(tmp_pat
     assert main(["demos", "--task", name, "--count", "2", "--workers", "1"]) == 2
     assert "made with action noise 0.3" in capsys.readouterr().err
     assert sorted(p.name for p in (tmp_path / "dart").iterdir()) == before
+
+
+def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
+    """A replay that departs from its states is a FAIL, except on a task whose replay runs through numpy math
+    (LIBERO's controller), with the checksum and simulator versions equal and the recording's float kernels
+    unknown or not this machine's: then it is reported as a drift of this CPU."""
+    import dataclasses
+
+    from bench.provenance import REPO_ROOT
+    from suites.demos import DemoSet, float_kernels, verify_demos, with_meta
+
+    spec = TASKS.get("hammer")
+    stored = DemoSet.load(REPO_ROOT / "data" / "demos" / "hammer.npz", verify=False)
+    ep = stored.episodes[0]
+    # As if recorded where the float kernels differ: the states part from this machine's after step 10.
+    moved = dataclasses.replace(ep, states=np.concatenate([ep.states[:10], ep.states[10:] + 1e-3]))
+    demos = DemoSet(stored.task, [moved], {k: v for k, v in stored.meta.items() if k != "float_kernels"})
+    demos = with_meta(demos, checksum=demos.checksum())
+    r = verify_demos(spec, demos, episodes=1)
+    assert not r["ok"] and r["drift_from"] == 10 and not r["cpu_drift"], "plain MuJoCo replays exactly anywhere"
+
+    cpu_bound = type("CpuBoundHammer", (type(spec),), {"replay_depends_on_cpu": True})
+    flagged = cpu_bound(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.init})
+    assert verify_demos(flagged, demos, episodes=1)["cpu_drift"]
+    same_cpu = with_meta(demos, float_kernels=float_kernels())
+    assert not verify_demos(flagged, same_cpu, episodes=1)["cpu_drift"], "recorded on these kernels: no excuse"
+    other_mujoco = with_meta(demos, versions={**demos.meta["versions"], "mujoco": "0.0.1"})
+    r = verify_demos(flagged, other_mujoco, episodes=1)
+    assert not r["cpu_drift"] and r["version_changes"]["mujoco"][0] == "0.0.1"
+    assert not verify_demos(flagged, with_meta(demos, checksum="0" * 64), episodes=1)["cpu_drift"]

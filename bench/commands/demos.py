@@ -222,10 +222,21 @@ def _verify(specs, args, explicit: bool) -> int:
             unreadable.append(e)
             continue
         r = verify_demos(spec, demos, episodes=args.episodes)
-        ok = r["ok"] and r["checksum_ok"]
+        ok = (r["ok"] or r["cpu_drift"]) and r["checksum_ok"]
         bad += int(not ok)
-        print(f"{spec.name:22s} {'ok  ' if ok else 'FAIL'} episodes {len(demos.episodes)} "
-              f"max state error {r['max_state_error']:.2e} checksum {'ok' if r['checksum_ok'] else 'MISMATCH'}")
+        status = "FAIL" if not ok else ("ok  " if r["ok"] else "drift")
+        line = (f"{spec.name:22s} {status} episodes {len(demos.episodes)} "
+                f"max state error {r['max_state_error']:.2e} checksum {'ok' if r['checksum_ok'] else 'MISMATCH'}")
+        if r["cpu_drift"]:
+            kernels = r["float_kernels"]
+            line += (f"; departs from step {r['drift_from']} on this CPU ({kernels['here']} float kernels; the "
+                     f"recording's: {kernels['recorded'] or 'not recorded'}): this task's controller runs in numpy, "
+                     "whose BLAS picks its code by CPU, and contacts amplify the last bits; checksum and "
+                     "simulator versions match")
+        elif not r["ok"] and r["version_changes"]:
+            line += "; simulator versions differ from the recording's: " + ", ".join(
+                f"{k} {a} -> {b}" for k, (a, b) in r["version_changes"].items())
+        print(line)
     if unreadable:
         e = unreadable[0]
         more = f" (and {len(unreadable) - 1} more unreadable file(s))" if len(unreadable) > 1 else ""
