@@ -74,7 +74,20 @@ def profile_encoder(name: str, profile: Profile):
     enc = ENCODERS.get(name)
     names = {f.name for f in dataclasses.fields(enc) if f.init}
     enc = override(enc, {k: v for k, v in profile.encoder_defaults.items() if k in names}, "profile.encoder_defaults.")
-    return override(enc, profile.encoder_settings.get(name, {}), f"profile.encoder_settings.{name}.")
+    source = settings_source(name, profile)
+    return override(enc, profile.encoder_settings.get(source, {}), f"profile.encoder_settings.{source}.")
+
+
+def settings_source(name: str, profile: Profile) -> str:
+    """Whose ``encoder_settings`` an encoder reads: its own entry, else that of the nearest registered encoder
+    whose config class it subclasses (an encoder of one's own built on SD 1.5's class reads the small profile's
+    SD weights, which fit the classes it loads); else its own name (no settings)."""
+    if name in profile.encoder_settings:
+        return name
+    mro = type(ENCODERS.get(name)).__mro__
+    ancestors = sorted((mro.index(type(ENCODERS.get(n))), n) for n in profile.encoder_settings
+                       if n in ENCODERS and type(ENCODERS.get(n)) in mro[1:])
+    return ancestors[0][1] if ancestors else name
 
 
 def get_method(name: str) -> Method:

@@ -33,6 +33,9 @@ def git_commit() -> str:
                                 timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
                                capture_output=True, text=True, timeout=10).stdout.strip()
+        # A new plugin file (conditions/mine.py) is code the commit lacks; new records and caches are not.
+        dirty = dirty or subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "--", "*.py"],
+                                        cwd=REPO_ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
         return (commit or "unknown") + ("-dirty" if dirty and commit else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -10,9 +10,11 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import pkgutil
+import traceback
 from typing import Generic, Iterator, TypeVar
 
-from bench.errors import unknown_name
+from bench.errors import UserError, unknown_name
+from bench.io import first_line
 
 T = TypeVar("T")
 
@@ -50,7 +52,20 @@ class Registry(Generic[T]):
         if hasattr(module, "__path__"):
             for info in sorted(pkgutil.iter_modules(module.__path__), key=lambda m: m.name):
                 if not info.name.startswith("_"):
-                    importlib.import_module(f"{self.package}.{info.name}")
+                    self._import_plugin(f"{self.package}.{info.name}")
+
+    def _import_plugin(self, name: str) -> None:
+        """A plugin file that fails to import is one error naming it and where it failed (a new file being
+        written is the usual cause), not a traceback from inside the registry; discovery is retried next time."""
+        try:
+            importlib.import_module(name)
+        except Exception as e:  # noqa: BLE001 - any error in user plugin code
+            self._discovered = False
+            frames = traceback.extract_tb(e.__traceback__)
+            where = f" at {frames[-1].filename}:{frames[-1].lineno}" if frames else ""
+            raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {first_line(e)}{where}",
+                            f"fix that file, or rename it with a leading '_' to leave it out of `{self.kind}` "
+                            "discovery") from e
 
     def get(self, name: str) -> T:
         self._discover()

@@ -85,8 +85,8 @@ class Condition(nn.Module):
         """-> context (batch_size, 77, D)."""
 
     def token_labels(self) -> list[str]:
-        """A label per context position (77), for cross-attention figures."""
-        return [f"tok{i}" for i in range(77)]
+        """A label per context position (77), for cross-attention figures; position 0 is always CLIP's <bos>."""
+        return ["<bos>", *[f"tok{i}" for i in range(1, 77)]]
 
     def static_key(self) -> dict[str, Any]:
         """For static conditions: what the context depends on (part of the feature-cache key)."""

@@ -197,3 +197,22 @@ def test_a_config_folder_or_unreadable_file_is_one_user_error(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00 not text")
     with pytest.raises(UserError, match="config file"):
         load_config_file(binary)
+
+
+def test_an_encoder_of_ones_own_on_a_registered_class_reads_its_ancestors_small_weights(monkeypatch):
+    """A subclass of SD 1.5's config (say, its features pooled otherwise) needs no SMALL_WEIGHTS entry."""
+    import dataclasses
+
+    from bench.build import profile_encoder
+    from bench.registry import ENCODERS
+    from encoders.sd15 import SD15Config
+
+    @dataclasses.dataclass(frozen=True)
+    class PooledSD15(SD15Config):
+        pool: int = 2
+
+    ENCODERS._discover()
+    monkeypatch.setitem(ENCODERS._entries, "sd15-pooled", PooledSD15(name="sd15-pooled"))
+    small = get_profile("small")
+    assert profile_encoder("sd15-pooled", small).weights == profile_encoder("sd15", small).weights == "weights/sd15-small"
+    assert profile_encoder("state", small).name == "state"  # no ancestor with settings: its own defaults

@@ -15,7 +15,9 @@ from bench.registry import ENCODERS
 from encoders.base import Encoder, EncoderConfig
 
 PIXEL = [n for n in ENCODERS.names() if type(ENCODERS.get(n)).uses_pixels]
-TRAINABLE = {"cnn"}  # tabula rasa: trained with the policy
+TRAINABLE = {n for n in ENCODERS.names() if not type(ENCODERS.get(n)).frozen}  # trained with the policy
+assert "cnn" in TRAINABLE  # the tabula-rasa CNN declares it; a class that lost the flag fails here
+#: Encoders with no pretrained weights to find (a new one of this kind is added here).
 NO_WEIGHTS = {"cnn", "state"}
 FILE_RE = re.compile(r"[\w/.-]+\.(json|pth|bin|safetensors|txt)")
 

@@ -82,3 +82,59 @@ def test_discovery_imports_no_heavy_library():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "", f"registry discovery imported {out}"
+
+
+def _plugin_package(tmp_path, monkeypatch, files: dict[str, str]) -> str:
+    pkg = tmp_path / "myplugins"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name, text in files.items():
+        (pkg / name).write_text(text)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "myplugins"
+
+
+def test_a_plugin_that_fails_to_import_is_one_error_naming_its_file_and_line(tmp_path, monkeypatch):
+    package = _plugin_package(tmp_path, monkeypatch, {"good.py": "X = 1\n", "broken.py": "X = 1\nimport no_such_lib_q\n"})
+    reg = Registry("condition", package)
+    with pytest.raises(UserError) as e:
+        reg.names()
+    assert "condition plugin myplugins.broken failed to import: ModuleNotFoundError" in e.value.problem
+    assert f"{tmp_path / 'myplugins' / 'broken.py'}:2" in e.value.problem and "leading '_'" in e.value.fix
+    with pytest.raises(UserError):  # not half-discovered: asked again, it says so again
+        reg.get("anything")
+
+
+def test_a_grid_of_ones_own_is_one_file_in_bench_grids():
+    """bench/grids is a plugin package like conditions/: the paper's grids in __init__, any other file found."""
+    import bench.grids
+    from bench.grids import GRIDS
+
+    assert hasattr(bench.grids, "__path__") and GRIDS.package == "bench.grids"
+    assert GRIDS.names()[:2] == ["table1", "table2"]  # the paper's order, not alphabetical
+
+
+def test_a_record_made_with_an_uncommitted_plugin_file_says_dirty(tmp_path, monkeypatch):
+    from bench import provenance
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    monkeypatch.setattr(provenance, "REPO_ROOT", tmp_path)
+
+    def commit():
+        provenance.git_commit.cache_clear()
+        return provenance.git_commit()
+
+    try:
+        assert not commit().endswith("-dirty")
+        (tmp_path / "seed0.json").write_text("{}")  # a new record is not code
+        assert not commit().endswith("-dirty")
+        (tmp_path / "mine.py").write_text("y = 2\n")  # a new plugin is
+        assert commit().endswith("-dirty")
+    finally:
+        provenance.git_commit.cache_clear()

@@ -8,6 +8,10 @@ are shown as missing: they are never filled.
 
 The paper's own numbers for every grid are data in ``results/paper/<grid>.csv`` (transcriptions, not
 measurements); row method names and task names there match the grids here.
+
+The paper's grids are registered here, in the paper's order.  A grid of your own is one more file in this
+package (``bench/grids/<name>.py``, found by name like every plugin) that registers a ``Grid``; it can reuse
+this module's rows and column groups, e.g. Table 1's rows plus a row for a new method.
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@
 Each table environment is located by its ``\\label``; every body row is split on ``&`` and each score cell
 ``<mean> \\footnotesize{$\\pm$ <std>}`` is read as printed (``\\phantom`` padding and ``\\text``/``\\textbf``
 wrappers dropped; the paper's decimal commas, e.g. ``2,3``, read as points).  Rows are matched to the grids
-of ``bench/grids.py`` by position (the grids list rows in the paper's order), so method and task names are
+of ``bench/grids/__init__.py`` by position (the grids list rows in the paper's order), so method and task names are
 the bench's.  ``--check`` compares with the committed CSVs instead of writing them.  These are
 transcriptions of reported numbers, never measurements.
 """
