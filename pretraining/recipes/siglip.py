@@ -36,7 +36,8 @@ shipped tower falls from 0.391 at its patch embeddings (10/12 over the twins) to
 after blocks 1-4 and 0.383 after the post norm, while its twins stay 0.385-0.398 at every depth: each trained
 block drops some of the state.  Nor the starting point (transformers' SigLIP init probes 0.382, the twins' PyTorch
 per-layer defaults 0.391): trained from the twins' own init (``bench.probe.randomize``, seed 0), 0.386 vs 0.391
-(seeds 0-2), 6/12.
+(seeds 0-2), 6/12.  Nor SigLIP's own regime of larger batches (256 pairs x 125 steps, the same samples as 64 x 500,
+more negatives a step): 0.361 vs the twins' 0.391 (seeds 0-2), 4/12, walker-walk 0.088.
 """
 from __future__ import annotations
 
