@@ -53,6 +53,14 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_capability() -> str:
+    """The vector ISA this machine's float kernels dispatch to (AVX512, AVX2, ...; torch's name for it): numpy's
+    BLAS and torch pick their code by CPU, so results through them are bit-exact only between equal ones."""
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
+
+
 def machine() -> dict[str, str]:
     import torch
 
@@ -61,8 +69,7 @@ def machine() -> dict[str, str]:
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_model": cpu_model(),
-        # The vector ISA torch's CPU kernels dispatch to (AVX512, AVX2, ...).
-        "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        "cpu_capability": cpu_capability(),
         "cpus": str(os.cpu_count()),
         "device": device,
         "python": platform.python_version(),

@@ -21,7 +21,7 @@ import numpy as np
 
 from bench.errors import UserError
 from bench.io import arrays_checksum, save_npz, write_json
-from bench.provenance import REPO_ROOT, package_versions
+from bench.provenance import REPO_ROOT, cpu_capability, package_versions
 
 FORMAT_VERSION = 1
 
@@ -217,7 +217,7 @@ def generate_demos(spec, count: int, path: Path | None = None, start_seed: int =
         "rejected": rejected,
         **_noise_meta(action_noise),
         "versions": package_versions(),
-        "float_kernels": float_kernels(),
+        "float_kernels": cpu_capability(),
         "seconds": round(time.time() - t0, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
@@ -264,14 +264,6 @@ def check_action_noise(task: str, meta: dict, action_noise: float) -> None:
                         f"pass --action-noise {had:g} to extend them, or --force to generate the set anew")
 
 
-def float_kernels() -> str:
-    """The vector ISA this machine's float kernels dispatch to (AVX512, AVX2, ...): numpy's BLAS and torch pick
-    their code by CPU, so a replay through numpy math is exact only where this matches the recording's."""
-    import torch
-
-    return str(torch.backends.cpu.get_cpu_capability())
-
-
 #: Packages whose version decides a replay: a difference is a drift of the simulator, never excused.
 REPLAY_PACKAGES = ("mujoco", "dm-control", "metaworld", "gymnasium-robotics", "robosuite", "libero", "numpy")
 
@@ -308,10 +300,10 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
     recorded = demos.meta.get("float_kernels")
     ok = worst <= atol
     cpu_drift = (not ok and type(spec).replay_depends_on_cpu and checksum_ok and not version_changes
-                 and recorded != float_kernels())
+                 and recorded != cpu_capability())
     return {"task": spec.name, "max_state_error": worst, "ok": ok, "checksum_ok": checksum_ok,
             "drift_from": drift_from, "cpu_drift": cpu_drift, "version_changes": version_changes,
-            "float_kernels": {"recorded": recorded, "here": float_kernels()}}
+            "float_kernels": {"recorded": recorded, "here": cpu_capability()}}
 
 
 def with_meta(demos: DemoSet, **extra) -> DemoSet:

@@ -360,7 +360,8 @@ def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
     import dataclasses
 
     from bench.provenance import REPO_ROOT
-    from suites.demos import DemoSet, float_kernels, verify_demos, with_meta
+    from bench.provenance import cpu_capability
+    from suites.demos import DemoSet, verify_demos, with_meta
 
     spec = TASKS.get("hammer")
     stored = DemoSet.load(REPO_ROOT / "data" / "demos" / "hammer.npz", verify=False)
@@ -375,7 +376,7 @@ def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
     cpu_bound = type("CpuBoundHammer", (type(spec),), {"replay_depends_on_cpu": True})
     flagged = cpu_bound(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.init})
     assert verify_demos(flagged, demos, episodes=1)["cpu_drift"]
-    same_cpu = with_meta(demos, float_kernels=float_kernels())
+    same_cpu = with_meta(demos, float_kernels=cpu_capability())
     assert not verify_demos(flagged, same_cpu, episodes=1)["cpu_drift"], "recorded on these kernels: no excuse"
     other_mujoco = with_meta(demos, versions={**demos.meta["versions"], "mujoco": "0.0.1"})
     r = verify_demos(flagged, other_mujoco, episodes=1)
