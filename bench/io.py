@@ -78,8 +78,9 @@ def blocking_file(folder: str | Path) -> Path | None:
 
 
 def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
-    """Create ``path`` if needed and write (then delete) a file in it: an unwritable results folder is
-    found before a run starts, not after hours of training."""
+    """Write (then delete) a file in ``path``, or in its nearest existing ancestor when it does not exist yet:
+    an unwritable results folder is found before a run starts, not after hours of training.  Nothing is
+    created, so a later check that refuses the command leaves no empty folder; writers make their folders."""
     from bench.errors import UserError
 
     path = require_path(path, what)
@@ -87,9 +88,9 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     if blocker is not None:
         raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is a file, not a folder",
                         "give a folder path (one that exists or can be created)")
+    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=path)
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=existing)
         os.close(fd)
         os.unlink(probe)
     except OSError as e:

@@ -479,6 +479,10 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     skipped = [Outcome(s, "skipped") for s in p.skipped]
     labels = _labels(p.runs + p.skipped)
     if dry_run:
+        if p.runs:  # what the real sweep would refuse, the dry run refuses too (it creates nothing)
+            from bench.io import check_writable_dir
+
+            check_writable_dir(results_dir, "--results-dir")
         for s in p.skipped:
             log(f"skip {s.key} (ok record exists)")
         for s in p.runs:

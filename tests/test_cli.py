@@ -25,6 +25,21 @@ def bench(*args, cwd=None):
     (["expert", "list", "--task", "hamer"], "unknown task 'hamer'"),
     (["nonsense"], "invalid choice"),
     (["probe", "--rows", "siglp"], "unknown --rows 'siglp'"),
+    # found by a second bad-input audit: each was ignored, a traceback, or a misleading fix
+    (["probe", "--task", "libero-long-multitask"], "the pretraining corpus has no frames of task"),
+    (["probe", "--out", ""], "empty --out"),
+    (["probe", "--profile", "paper"], "the probe reads the small backbones pretrained here: use --profile small"),
+    (["pretrain", "--list", "nosuch"], "--list takes no names"),
+    (["pretrain", "--list", "--steps", "5"], "--list takes no --steps"),
+    (["pretrain", "clip-small", "--out", ""], "empty --out"),
+    (["expert", "list", "--force"], "--force applies to `bench expert train`"),
+    (["figure", "fig9", "--list"], "takes no name"),
+    (["perf", "--device", "cudax"], "unknown device 'cudax'"),
+    (["sweep", "table1", "--launcher", "slurm", "--jobs", "4", "--dry-run"], "--jobs sets local or Ray"),
+    (["sweep", "table1", "--launcher", "slurm", "--submitit-cluster", "bogus", "--dry-run"],
+     "unknown submitit cluster 'bogus'"),
+    (["sweep", "table1", "--tasks", "hammer", "--methods", "scr", "--seeds", "0", "--force", "--dry-run",
+      "--results-dir", "/proc/no-results"], "--results-dir '/proc/no-results' is not writable"),
 ])
 def test_bad_input_is_one_clear_line(args, expect):
     out = bench(*args)
@@ -72,3 +87,21 @@ def test_a_reader_that_leaves_early_gets_no_traceback():
     finally:
         os.close(write_end)
     assert p.returncode == 141 and "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["attention", "--task", "nosuch", "--method", "scr", "--out", "{tmp}/a/x.png"],
+    ["eval", "--run", "{tmp}/nope/none.json", "--video", "1"],
+    ["report", "--results-dir", "{tmp}/nores", "--out", "{tmp}/r/sub/index.html"],
+])
+def test_a_refused_command_leaves_no_folder_behind(args, tmp_path):
+    """An output folder is checked for writability without being made: a later refusal leaves nothing."""
+    out = bench(*[a.format(tmp=tmp_path) for a in args])
+    assert out.returncode == 2 and out.stderr.startswith("bench: error:"), out.stderr
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.rglob("*"))
+
+
+def test_table_refuses_a_folder_without_runs(tmp_path):
+    out = bench("table", "table1", "--results-dir", str(tmp_path))
+    assert out.returncode == 2 and "holds no runs/ folder" in out.stderr, out.stderr
+    assert list(tmp_path.iterdir()) == []

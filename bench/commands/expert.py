@@ -40,6 +40,8 @@ def run(args) -> int:
     names = [n for t in (args.task or []) for n in t.split(",") if n]
     specs = [TASKS.get(n) for n in names]  # an unknown name is refused here, before any work
     if args.action == "list":
+        if args.force:
+            raise UserError("--force applies to `bench expert train`", "drop --force to list the experts")
         if specs:  # the asked-for tasks, with what makes their demos when it is not an RL expert
             for s in specs:
                 if s.expert.get("kind") == "sac":

@@ -24,6 +24,9 @@ def run(args) -> int:
     from bench.errors import unknown_name
 
     if args.list:
+        if args.name:
+            raise UserError(f"--list lists every figure; it takes no name ({args.name!r})",
+                            "run `bench figure --list` alone, or drop --list to draw one")
         for name, what in FIGURES.items():
             print(f"{name:8s} {what}")
         return 0

@@ -57,7 +57,9 @@ def run(args) -> int:
                                ("--warmup", args.warmup, 0), ("--repeats", args.repeats, 1)):
         if value < least:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
-    if args.device != "cpu" and not args.device.startswith("cuda"):
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", args.device):
         raise UserError(f"unknown device {args.device!r}", "use cpu, cuda or cuda:N")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"device {args.device!r} asked for but CUDA is not available", "use --device cpu")

@@ -48,7 +48,13 @@ def run(args) -> int:
     from bench.registry import RECIPES
     from pretraining.weights import CARD, WEIGHTS_ROOT, write_card
 
+    if args.out is not None and not args.out.strip():
+        raise UserError("empty --out", "give a weights root folder, or leave --out out for weights/")
     root = Path(args.out) if args.out else WEIGHTS_ROOT
+    if args.list and (args.names or args.steps is not None or args.force):
+        extra = "names" if args.names else ("--steps" if args.steps is not None else "--force")
+        raise UserError(f"--list takes no {extra}: it lists every recipe", "run `bench pretrain --list` alone, "
+                        "or drop --list to train")
     if args.list or not args.names:
         for name in RECIPES.names():
             card = root / name / CARD

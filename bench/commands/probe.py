@@ -52,6 +52,11 @@ def run(args) -> int:
     tasks = [t for spec in (args.task or TASK_NAMES) for t in spec.split(",")]
     for t in tasks:
         TASKS.get(t)
+        if t not in TASK_NAMES:  # a registered task the corpus has no frames of (LIBERO, a multi-task run)
+            raise UserError(f"the pretraining corpus has no frames of task {t!r}",
+                            f"probe one of the corpus's tasks: {', '.join(TASK_NAMES)}")
+    if args.out is not None and not args.out.strip():
+        raise UserError("empty --out", "give a folder, or leave --out out for results/probe")
     try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:
@@ -77,7 +82,9 @@ def run(args) -> int:
         report = profile_encoder(row.encoder, prof).weights_report()
         if not report.get("found"):
             raise UserError(f"no weights for {row.label}: {report.get('problem', report.get('looks_in'))}",
-                            "run `bench pretrain all` (or git checkout -- weights/)")
+                            "run `bench pretrain all` (or git checkout -- weights/)" if prof.name == "small" else
+                            f"the probe reads the small backbones pretrained here: use --profile small (profile "
+                            f"{prof.name!r} needs weights this project cannot make)")
     from bench.io import check_writable_dir
 
     out = check_writable_dir(output_folder(args.rows, args.out), "--out")

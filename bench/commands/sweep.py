@@ -53,6 +53,10 @@ def add_parser(sub):
     return p
 
 
+#: submitit's AutoExecutor clusters (``--submitit-cluster``).
+SUBMITIT_CLUSTERS = ("slurm", "local", "debug")
+
+
 def check_flags_apply(args) -> None:
     """A launcher's flags only with that launcher; W&B's project and entity only with --wandb."""
     from bench.errors import UserError, unknown_name
@@ -66,6 +70,11 @@ def check_flags_apply(args) -> None:
             flag = "--" + given[0].replace("_", "-")
             raise UserError(f"{flag} is a {launcher} setting, but the launcher is {args.launcher}",
                             f"add --launcher {launcher}, or drop {flag}")
+    if args.jobs is not None and args.launcher == "slurm":  # each Slurm job is one run, on its own node
+        raise UserError("--jobs sets local or Ray worker processes, but the launcher is slurm",
+                        "drop --jobs (--slurm-array-parallelism caps how many jobs run at once)")
+    if args.submitit_cluster not in (None, *SUBMITIT_CLUSTERS):
+        raise unknown_name("submitit cluster", args.submitit_cluster, SUBMITIT_CLUSTERS)
     extra = [f for f, v in (("--wandb-project", args.wandb_project), ("--wandb-entity", args.wandb_entity)) if v]
     if extra and not args.wandb:
         raise UserError(f"{extra[0]} without --wandb", "add --wandb to log to Weights & Biases, or drop it")

@@ -48,9 +48,11 @@ def run(args) -> int:
     from bench.io import check_writable_dir
     from bench.records import check_profile_label
 
-    if not Path(args.results_dir).is_dir():  # a misspelled folder would render an empty table, exit 0
-        raise UserError(f"no results folder {str(args.results_dir)!r}",
-                        "give --results-dir a folder that holds runs/ (results/ of the repository by default)")
+    if not (Path(args.results_dir) / "runs").is_dir():  # a misspelled folder would render an empty table, exit 0
+        raise UserError(f"no results folder {str(args.results_dir)!r}" if not Path(args.results_dir).is_dir()
+                        else f"{str(args.results_dir)!r} holds no runs/ folder (no records to render)",
+                        "give --results-dir a folder that holds runs/ (results/ of the repository by default), "
+                        "or make records first (`bench run ...`, `bench sweep ...`)")
     check_writable_dir(args.results_dir, "--results-dir")  # the tables are written under it
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     formats = FORMATS if fmt == "all" else (fmt,)
