@@ -31,6 +31,11 @@ class Resume:
     evaluations: list = field(default_factory=list)
 
 
+def param_order(agent) -> list[str]:
+    """The trainable parameters' names in the order the optimizer holds them (``bench.train``)."""
+    return [n for n, p in agent.named_parameters() if p.requires_grad]
+
+
 def _shapes(state: dict) -> dict:
     return {k: tuple(v.shape) for k, v in state.items()}
 
@@ -59,6 +64,12 @@ class Checkpointer:
             set_aside(path, "stale", "is a resume point written under other settings than this run's; "
                                      "starting from epoch 0")
             return Resume()
+        if "param_order" in ck and ck["param_order"] != param_order(agent):
+            # Optimizer state is matched to parameters by position: a new order (same shapes) would load the
+            # Adam moments of one tensor into another.
+            set_aside(path, "stale", "is a resume point whose trainable parameters came in another order; "
+                                     "starting from epoch 0")
+            return Resume()
         if _shapes(ck["agent"]) != _shapes(agent.trainable_state()):
             set_aside(path, "stale", "is a resume point of another model (its tensors do not match this run's); "
                                      "starting from epoch 0")
@@ -75,7 +86,7 @@ class Checkpointer:
     def save_partial(self, epoch: int, losses: list, evaluations: list, agent, optimizer) -> None:
         save_torch(self.key.partial, {"config": self.config, "epoch": epoch, "losses": losses,
                                       "evaluations": evaluations, "agent": agent.trainable_state(),
-                                      "optimizer": optimizer.state_dict()})
+                                      "optimizer": optimizer.state_dict(), "param_order": param_order(agent)})
 
     def save_final(self, cfg, agent, feature_shape, action_dim: int, condition_extra: dict) -> Path:
         save_torch(self.key.checkpoint, {

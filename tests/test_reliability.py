@@ -128,7 +128,8 @@ def _killed_at_epoch(monkeypatch, epoch: int):
     return real
 
 
-@pytest.mark.parametrize("damage,reason", [("truncate", "corrupt"), ("other-config", "stale"), ("optimizer", "stale")])
+@pytest.mark.parametrize("damage,reason", [("truncate", "corrupt"), ("other-config", "stale"), ("optimizer", "stale"),
+                                           ("reordered", "stale")])
 def test_a_bad_resume_point_is_set_aside_and_the_run_starts_over(tmp_path, cache, monkeypatch, capsys, damage, reason):
     from bench.io import load_torch, save_torch
 
@@ -146,9 +147,14 @@ def test_a_bad_resume_point_is_set_aside_and_the_run_starts_over(tmp_path, cache
         ck = load_torch(partial)
         ck["config"]["profile"]["lr"] = 0.5
         save_torch(partial, ck)
-    else:  # an optimizer of other parameter groups (code that changed them): it must not block the run
+    elif damage == "optimizer":  # an optimizer of other parameter groups (code that changed them): no block
         ck = load_torch(partial)
         ck["optimizer"] = {"state": {}, "param_groups": []}
+        save_torch(partial, ck)
+    else:  # written by code that listed the same parameters in another order: the moments would be misplaced
+        ck = load_torch(partial)
+        assert len(ck["param_order"]) > 1
+        ck["param_order"] = ck["param_order"][::-1]
         save_torch(partial, ck)
     capsys.readouterr()
     rec = run_one(TASK, "state-oracle", 0, "tiny", settings, tmp_path)
