@@ -51,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     if not sys.stderr.isatty():  # Hugging Face's loading/saving bars are carriage-return noise in a log file
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     try:
-        args = build_parser().parse_args(argv)
+        args, extra = build_parser().parse_known_args(argv)
+        if extra:  # named with the command's own help (argparse would point at `bench --help`)
+            raise UserError(f"unrecognized arguments: {' '.join(extra)}", f"see `bench {args.command} --help`")
         from bench.environment import check_environment
         from bench.progress import quiet_while
 

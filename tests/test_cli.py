@@ -24,6 +24,7 @@ def bench(*args, cwd=None):
     (["expert", "train", "--task", "hammer"], "have no RL expert"),
     (["expert", "list", "--task", "hamer"], "unknown task 'hamer'"),
     (["nonsense"], "invalid choice"),
+    (["run", "--bogus"], "unrecognized arguments: --bogus\n  fix: see `bench run --help`"),
     (["probe", "--rows", "siglp"], "unknown --rows 'siglp'"),
     # found by a second bad-input audit: each was ignored, a traceback, or a misleading fix
     (["probe", "--task", "libero-long-multitask"], "the pretraining corpus has no frames of task"),
