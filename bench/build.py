@@ -84,10 +84,13 @@ def settings_source(name: str, profile: Profile) -> str:
     SD weights, which fit the classes it loads); else its own name (no settings)."""
     if name in profile.encoder_settings:
         return name
-    mro = type(ENCODERS.get(name)).__mro__
-    ancestors = sorted((mro.index(type(ENCODERS.get(n))), n) for n in profile.encoder_settings
-                       if n in ENCODERS and type(ENCODERS.get(n)) in mro[1:])
-    return ancestors[0][1] if ancestors else name
+    mro = type(ENCODERS.get(name)).__mro__  # its own class first: another instance of SD15Config reads sd15's
+    ranked = sorted((mro.index(type(ENCODERS.get(n))), n) for n in profile.encoder_settings
+                    if n in ENCODERS and type(ENCODERS.get(n)) in mro)
+    nearest = [n for d, n in ranked if d == ranked[0][0]] if ranked else []
+    if not nearest or any(profile.encoder_settings[n] != profile.encoder_settings[nearest[0]] for n in nearest):
+        return name  # none, or equally near entries that disagree: no guess (its weights error says what to set)
+    return nearest[0]
 
 
 def get_method(name: str) -> Method:

@@ -74,7 +74,8 @@ def blocking_file(folder: str | Path) -> Path | None:
     """The first of ``folder`` and its ancestors that exists and is not a folder (so ``folder`` cannot be
     made), else None."""
     folder = Path(folder)
-    return next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), None)
+    # A dangling symlink blocks too: it exists as a name, so nothing can be made there.
+    return next((p for p in (folder, *folder.parents) if (p.exists() or p.is_symlink()) and not p.is_dir()), None)
 
 
 def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
@@ -86,7 +87,8 @@ def check_writable_dir(path: str | Path, what: str = "folder") -> Path:
     path = require_path(path, what)
     blocker = blocking_file(path)
     if blocker is not None:
-        raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is a file, not a folder",
+        kind = "a symlink to nothing" if blocker.is_symlink() and not blocker.exists() else "a file, not a folder"
+        raise UserError(f"{what} {str(path)!r} is not writable: {str(blocker)!r} is {kind}",
                         "give a folder path (one that exists or can be created)")
     existing = next(p for p in (path, *path.absolute().parents) if p.exists())
     try:

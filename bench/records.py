@@ -21,7 +21,8 @@ through ``profile_records``.  Schema (version 1):
     error         {"type", "message", "traceback"} when status is "failed"
 
 An ok record's numbers must agree (``validate``): every metric in [0, 100], each evaluation's mean the mean of
-its episodes (of its tasks' means for a multi-task run), ``best`` and ``best_epoch`` the first best evaluation's.
+its episodes (a multi-task run's per-task means each the mean of that task's episodes), ``best`` and
+``best_epoch`` the first best evaluation's.
 """
 from __future__ import annotations
 
@@ -82,12 +83,28 @@ def _inner_problems(record: dict[str, Any]) -> list[str]:
     return problems
 
 
-def _expected_mean(ev: dict) -> float:
-    """A multi-task evaluation's mean is over its tasks' means (``tasks``), any other over its episodes."""
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+
+
+def _evaluation_problem(ev: dict) -> str | None:
+    """An evaluation's mean is over its episodes (as the runner takes it); a multi-task one's ``tasks`` hold
+    each task's mean over that task's episodes."""
+    if not ev["episodes"]:
+        return f"the evaluation at epoch {ev['epoch']} has no episodes"
+    if not _close(ev["mean"], _mean([e["metric"] for e in ev["episodes"]])):
+        return f"the evaluation mean at epoch {ev['epoch']} is not the mean of its episodes"
     tasks = ev.get("tasks")
-    if isinstance(tasks, dict) and tasks and all(_finite(v) for v in tasks.values()):
-        return sum(tasks.values()) / len(tasks)
-    return sum(e["metric"] for e in ev["episodes"]) / len(ev["episodes"])
+    if isinstance(tasks, dict):
+        for task, value in tasks.items():
+            own = [e["metric"] for e in ev["episodes"] if e.get("task") == task]
+            if not (_finite(value) and own and _close(value, _mean(own))):
+                return f"task {task!r}'s mean at epoch {ev['epoch']} is not the mean of its episodes"
+    return None
 
 
 def _consistency_problems(record: dict[str, Any]) -> list[str]:
@@ -100,12 +117,9 @@ def _consistency_problems(record: dict[str, Any]) -> list[str]:
     metrics = [e["metric"] for ev in evaluations for e in ev["episodes"]]
     if not all(METRIC_RANGE[0] <= m <= METRIC_RANGE[1] for m in metrics + [record["best"]]):
         problems.append(f"every metric and 'best' lie in {list(METRIC_RANGE)} (a success rate in %, DMC's return / 10)")
-    wrong = [ev["epoch"] for ev in evaluations
-             if ev["episodes"] and not math.isclose(ev["mean"], _expected_mean(ev), rel_tol=1e-9, abs_tol=1e-9)]
-    if wrong:
-        problems.append(f"the evaluation mean at epoch {wrong[0]} is not the mean of its episodes")
+    problems += [p for p in map(_evaluation_problem, evaluations) if p][:1]
     top = max(evaluations, key=lambda ev: ev["mean"])  # the first best, as the runner picks it
-    if not math.isclose(record["best"], top["mean"], rel_tol=1e-9, abs_tol=1e-9):
+    if not _close(record["best"], top["mean"]):
         problems.append(f"'best' {record['best']} is not the best evaluation's mean ({top['mean']} at epoch "
                         f"{top['epoch']})")
     elif record.get("best_epoch") is not None and record["best_epoch"] != top["epoch"]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.util
 import pkgutil
 import traceback
 from typing import Generic, Iterator, TypeVar
@@ -61,8 +62,7 @@ class Registry(Generic[T]):
             importlib.import_module(name)
         except Exception as e:  # noqa: BLE001 - any error in user plugin code
             self._discovered = False
-            frames = traceback.extract_tb(e.__traceback__)
-            where = f" at {frames[-1].filename}:{frames[-1].lineno}" if frames else ""
+            where = f" at {_plugin_line(name, e)}" if _plugin_line(name, e) else ""
             raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {first_line(e)}{where}",
                             f"fix that file, or rename it with a leading '_' to leave it out of `{self.kind}` "
                             "discovery") from e
@@ -83,6 +83,17 @@ class Registry(Generic[T]):
 
     def __iter__(self) -> Iterator[T]:
         return iter(self.get(n) for n in self.names())
+
+
+def _plugin_line(module: str, e: BaseException) -> str:
+    """file:line in the plugin itself: a SyntaxError's own place, else the plugin's last frame in the traceback
+    (an error raised inside a library it imports points back at the plugin's import line)."""
+    if isinstance(e, SyntaxError) and e.filename:
+        return f"{e.filename}:{e.lineno}"
+    spec = importlib.util.find_spec(module)
+    frames = traceback.extract_tb(e.__traceback__)
+    own = [f for f in frames if spec is not None and f.filename == spec.origin]
+    return f"{own[-1].filename}:{own[-1].lineno}" if own else ""
 
 
 TASKS: Registry = Registry("task", "suites", "list them with `bench list tasks`")

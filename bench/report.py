@@ -162,7 +162,7 @@ def _probe_folder(folder: Path, root: Path, files: Path) -> list[str]:
         try:
             df = pd.read_csv(path)
         except (OSError, ValueError, pd.errors.ParserError) as e:
-            parts.append(f'<p class="warn">{html.escape(path.name)}: unreadable ({html.escape(str(e))})</p>')
+            parts.append(f'<p class="warn">{html.escape(name + path.name)}: unreadable ({html.escape(str(e))})</p>')
             continue
         parts += [f"<h3>{html.escape(name + path.name)}</h3>", frame_html(df)]
     images = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)

@@ -264,6 +264,10 @@ def check_action_noise(task: str, meta: dict, action_noise: float) -> None:
                         f"pass --action-noise {had:g} to extend them, or --force to generate the set anew")
 
 
+#: A CPU drift starts in the last bits: the first state past ``atol`` is at most this far off (measured on an
+#: AVX2 CPU: 8e-6 on libero-study-1, 3e-4 on living-1, where a grasp's contact takes 1e-6 to that in one
+#: step); a larger first departure, or one at the first step, is not excused.
+DRIFT_ONSET_MAX = 1e-3
 #: Packages whose version decides a replay: a difference is a drift of the simulator, never excused.
 REPLAY_PACKAGES = ("mujoco", "dm-control", "metaworld", "gymnasium-robotics", "robosuite", "libero", "numpy")
 
@@ -275,9 +279,11 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
     ``ok``: every state within ``atol``.  ``cpu_drift``: not ok, but only because this CPU's float kernels
     are not the recording machine's, on a task whose replay depends on them (``TaskSpec.replay_depends_on_cpu``),
     with the checksum and the simulator's package versions equal; ``drift_from`` is the first step past
-    ``atol``.  Demos that record their ``float_kernels`` and match this machine's get no such excuse."""
+    ``atol``, and the state there must be off by at most ``DRIFT_ONSET_MAX`` (a drift grows out of the last
+    bits; a code change jumps).  Demos that record their ``float_kernels`` and match this machine's get no
+    such excuse: the committed LIBERO sets record AVX512, on which they replay exactly."""
     env = spec.make_env()
-    worst, drift_from = 0.0, None
+    worst, drift_from, first_error = 0.0, None, 0.0
     sigma = float(demos.meta.get("action_noise", 0.0))
     try:
         low, high = env.action_bounds
@@ -287,7 +293,7 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
             for t in range(len(ep)):
                 err = float(np.max(np.abs(env.physics_state() - ep.states[t])))
                 if err > atol and drift_from is None:
-                    drift_from = t
+                    drift_from, first_error = t, err
                 worst = max(worst, err)
                 env.step(executed_action(ep.actions[t], noise[t], low, high) if sigma else ep.actions[t])
     finally:
@@ -299,10 +305,13 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
     version_changes = {k: (then[k], now.get(k)) for k in REPLAY_PACKAGES if k in then and then[k] != now.get(k)}
     recorded = demos.meta.get("float_kernels")
     ok = worst <= atol
+    # Last bits amplified by contacts grow out of the tolerance step by step; changed code jumps past it.
+    gradual = drift_from is not None and drift_from > 0 and first_error <= DRIFT_ONSET_MAX
     cpu_drift = (not ok and type(spec).replay_depends_on_cpu and checksum_ok and not version_changes
-                 and recorded != cpu_capability())
+                 and recorded != cpu_capability() and gradual)
     return {"task": spec.name, "max_state_error": worst, "ok": ok, "checksum_ok": checksum_ok,
-            "drift_from": drift_from, "cpu_drift": cpu_drift, "version_changes": version_changes,
+            "drift_from": drift_from, "drift_onset_error": first_error, "cpu_drift": cpu_drift,
+            "version_changes": version_changes,
             "float_kernels": {"recorded": recorded, "here": cpu_capability()}}
 
 

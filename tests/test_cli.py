@@ -106,3 +106,10 @@ def test_table_refuses_a_folder_without_runs(tmp_path):
     out = bench("table", "table1", "--results-dir", str(tmp_path))
     assert out.returncode == 2 and "holds no runs/ folder" in out.stderr, out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_results_dir_under_a_dangling_symlink_is_refused_before_any_work(tmp_path):
+    (tmp_path / "link").symlink_to(tmp_path / "gone")
+    out = bench("run", "--task", "hammer", "--method", "state-oracle", "--results-dir", str(tmp_path / "link" / "r"))
+    assert out.returncode == 2 and "is a symlink to nothing" in out.stderr, out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link"]

@@ -216,3 +216,5 @@ def test_an_encoder_of_ones_own_on_a_registered_class_reads_its_ancestors_small_
     small = get_profile("small")
     assert profile_encoder("sd15-pooled", small).weights == profile_encoder("sd15", small).weights == "weights/sd15-small"
     assert profile_encoder("state", small).name == "state"  # no ancestor with settings: its own defaults
+    monkeypatch.setitem(ENCODERS._entries, "sd15-mine", SD15Config(name="sd15-mine"))  # same class, new name
+    assert profile_encoder("sd15-mine", small).weights == "weights/sd15-small"

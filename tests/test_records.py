@@ -56,6 +56,10 @@ def test_round_trip(tmp_path):
     ({"evaluations": [{"epoch": 1, "mean": 80.0, "episodes": [{"seed": 1, "metric": 60.0}]}]},
      "the evaluation mean at epoch 1 is not the mean of its episodes"),
     ({"best": 800.0}, "lie in [0.0, 100.0]"),
+    ({"best": 90.0, "evaluations": [{"epoch": 1, "mean": 90.0, "episodes": []}]}, "at epoch 1 has no episodes"),
+    ({"best": 50.0, "evaluations": [{"epoch": 1, "mean": 50.0, "tasks": {"a": 100.0, "b": 0.0},
+                                     "episodes": [{"task": "a", "metric": 0.0}, {"task": "b", "metric": 100.0}]}]},
+     "task 'a''s mean at epoch 1 is not the mean of its episodes"),
 ])
 def test_schema_rejects_bad_records(broken, expect):
     with pytest.raises(UserError) as e:
@@ -67,6 +71,13 @@ def test_a_consistent_record_passes_with_its_first_best_and_a_rounded_mean():
     evs = [{"epoch": 1, "mean": 100 / 3, "episodes": [{"metric": m} for m in (100.0, 0.0, 0.0)]},
            {"epoch": 2, "mean": 100 / 3, "episodes": [{"metric": m} for m in (0.0, 100.0, 0.0)]}]
     assert validate(make_record(best=100 / 3, best_epoch=1, evaluations=evs))["best"] == 100 / 3
+
+
+def test_a_multitask_record_with_unequal_episodes_per_task_is_consistent():
+    """The runner's mean is over episodes; per-task means over each task's own."""
+    eps = [{"task": "a", "metric": 100.0}, {"task": "a", "metric": 0.0}, {"task": "b", "metric": 100.0}]
+    ev = {"epoch": 1, "mean": 200 / 3, "tasks": {"a": 50.0, "b": 100.0}, "episodes": eps}
+    assert validate(make_record(best=200 / 3, evaluations=[ev]))["best"] == 200 / 3
 
 
 def test_a_failed_records_loss_may_end_non_finite():

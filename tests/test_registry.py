@@ -85,8 +85,10 @@ def test_discovery_imports_no_heavy_library():
 
 
 def _plugin_package(tmp_path, monkeypatch, files: dict[str, str]) -> str:
-    pkg = tmp_path / "myplugins"
+    pkg = tmp_path / "myplugins"  # a fresh package per test: sys.modules keeps an earlier test's "myplugins"
     pkg.mkdir()
+    for cached in [m for m in sys.modules if m == "myplugins" or m.startswith("myplugins.")]:
+        monkeypatch.delitem(sys.modules, cached)
     (pkg / "__init__.py").write_text("")
     for name, text in files.items():
         (pkg / name).write_text(text)
@@ -103,6 +105,20 @@ def test_a_plugin_that_fails_to_import_is_one_error_naming_its_file_and_line(tmp
     assert f"{tmp_path / 'myplugins' / 'broken.py'}:2" in e.value.problem and "leading '_'" in e.value.fix
     with pytest.raises(UserError):  # not half-discovered: asked again, it says so again
         reg.get("anything")
+
+
+def test_a_plugin_error_names_the_plugins_own_line(tmp_path, monkeypatch):
+    """A SyntaxError at its place; an error inside a library the plugin imports at the plugin's import line."""
+    (tmp_path / "deeplib").mkdir()
+    (tmp_path / "deeplib" / "__init__.py").write_text("raise RuntimeError('lib is broken')\n")
+    package = _plugin_package(tmp_path, monkeypatch, {"syn.py": "x = 1\ndef (:\n", "uses.py": "y = 2\nimport deeplib\n"})
+    with pytest.raises(UserError) as e:
+        Registry("condition", package).names()  # uses.py's turn comes after syn.py's: syn.py fails first
+    assert "SyntaxError" in e.value.problem and f"{tmp_path / 'myplugins' / 'syn.py'}:2" in e.value.problem
+    (tmp_path / "myplugins" / "syn.py").unlink()
+    with pytest.raises(UserError) as e:
+        Registry("condition", package).names()
+    assert "RuntimeError: lib is broken" in e.value.problem and f"{tmp_path / 'myplugins' / 'uses.py'}:2" in e.value.problem
 
 
 def test_a_grid_of_ones_own_is_one_file_in_bench_grids():

@@ -355,8 +355,8 @@ def test_dart_demos_store_the_experts_labels_and_replay_with_their_noise(tmp_pat
 
 def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
     """A replay that departs from its states is a FAIL, except on a task whose replay runs through numpy math
-    (LIBERO's controller), with the checksum and simulator versions equal and the recording's float kernels
-    unknown or not this machine's: then it is reported as a drift of this CPU."""
+    (LIBERO's controller), with the checksum and simulator versions equal, the recording's float kernels
+    unknown or not this machine's, and a departure that starts small: then it is a drift of this CPU."""
     import dataclasses
 
     from bench.provenance import REPO_ROOT
@@ -367,9 +367,12 @@ def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
     stored = DemoSet.load(REPO_ROOT / "data" / "demos" / "hammer.npz", verify=False)
     ep = stored.episodes[0]
     # As if recorded where the float kernels differ: the states part from this machine's after step 10.
-    moved = dataclasses.replace(ep, states=np.concatenate([ep.states[:10], ep.states[10:] + 1e-3]))
-    demos = DemoSet(stored.task, [moved], {k: v for k, v in stored.meta.items() if k != "float_kernels"})
-    demos = with_meta(demos, checksum=demos.checksum())
+    def recorded_with(offset):
+        moved = dataclasses.replace(ep, states=np.concatenate([ep.states[:10], ep.states[10:] + offset]))
+        demos = DemoSet(stored.task, [moved], {k: v for k, v in stored.meta.items() if k != "float_kernels"})
+        return with_meta(demos, checksum=demos.checksum())
+
+    demos = recorded_with(1e-4)
     r = verify_demos(spec, demos, episodes=1)
     assert not r["ok"] and r["drift_from"] == 10 and not r["cpu_drift"], "plain MuJoCo replays exactly anywhere"
 
@@ -382,3 +385,5 @@ def test_verify_excuses_a_cpu_drift_only_where_the_replay_depends_on_the_cpu():
     r = verify_demos(flagged, other_mujoco, episodes=1)
     assert not r["cpu_drift"] and r["version_changes"]["mujoco"][0] == "0.0.1"
     assert not verify_demos(flagged, with_meta(demos, checksum="0" * 64), episodes=1)["cpu_drift"]
+    jump = verify_demos(flagged, recorded_with(0.1), episodes=1)  # a drift grows out of the last bits
+    assert jump["drift_from"] == 10 and not jump["cpu_drift"]

@@ -224,8 +224,8 @@ def _verify(specs, args, explicit: bool) -> int:
         r = verify_demos(spec, demos, episodes=args.episodes)
         ok = (r["ok"] or r["cpu_drift"]) and r["checksum_ok"]
         bad += int(not ok)
-        status = "FAIL" if not ok else ("ok  " if r["ok"] else "drift")
-        line = (f"{spec.name:22s} {status} episodes {len(demos.episodes)} "
+        status = "FAIL" if not ok else ("ok" if r["ok"] else "drift")
+        line = (f"{spec.name:22s} {status:5s} episodes {len(demos.episodes)} "
                 f"max state error {r['max_state_error']:.2e} checksum {'ok' if r['checksum_ok'] else 'MISMATCH'}")
         if r["cpu_drift"]:
             kernels = r["float_kernels"]
