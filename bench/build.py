@@ -80,8 +80,8 @@ def profile_encoder(name: str, profile: Profile):
 
 def settings_source(name: str, profile: Profile) -> str:
     """Whose ``encoder_settings`` an encoder reads: its own entry, else that of the nearest registered encoder
-    whose config class it subclasses (an encoder of one's own built on SD 1.5's class reads the small profile's
-    SD weights, which fit the classes it loads); else its own name (no settings)."""
+    of its config class or one it subclasses (an encoder of one's own built on SD 1.5's class reads the small
+    profile's SD weights, which fit the classes it loads); else its own name (no settings)."""
     if name in profile.encoder_settings:
         return name
     mro = type(ENCODERS.get(name)).__mro__  # its own class first: another instance of SD15Config reads sd15's

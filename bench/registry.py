@@ -62,7 +62,8 @@ class Registry(Generic[T]):
             importlib.import_module(name)
         except Exception as e:  # noqa: BLE001 - any error in user plugin code
             self._discovered = False
-            where = f" at {_plugin_line(name, e)}" if _plugin_line(name, e) else ""
+            line = _plugin_line(name, e)
+            where = f" at {line}" if line else ""
             raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {first_line(e)}{where}",
                             f"fix that file, or rename it with a leading '_' to leave it out of `{self.kind}` "
                             "discovery") from e
@@ -90,7 +91,10 @@ def _plugin_line(module: str, e: BaseException) -> str:
     (an error raised inside a library it imports points back at the plugin's import line)."""
     if isinstance(e, SyntaxError) and e.filename:
         return f"{e.filename}:{e.lineno}"
-    spec = importlib.util.find_spec(module)
+    try:
+        spec = importlib.util.find_spec(module)
+    except Exception:  # noqa: BLE001 - the place is a courtesy: never a second error
+        spec = None
     frames = traceback.extract_tb(e.__traceback__)
     own = [f for f in frames if spec is not None and f.filename == spec.origin]
     return f"{own[-1].filename}:{own[-1].lineno}" if own else ""
