@@ -22,7 +22,7 @@ def _record(task, suite, method, seed, best, status="ok"):
            "metric": {"name": "score", "rule": "test"}, "task": task, "suite": suite, "method": method, "seed": seed,
            "profile": "tiny", "protocol": {k: 1 for k in ("demos", "epochs", "eval_every", "eval_episodes",
                                                           "metric_rule", "camera", "image_size", "history")},
-           "evaluations": [{"epoch": 1, "mean": best, "episodes": []}] if status == "ok" else [],
+           "evaluations": [{"epoch": 1, "mean": best, "episodes": [{"seed": 0, "metric": best}]}] if status == "ok" else [],
            "versions": {}, "git_commit": "test"}
     if status == "failed":
         rec["error"] = {"type": "RuntimeError", "message": "boom"}
