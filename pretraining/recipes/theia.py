@@ -2,16 +2,18 @@
 
 Student: the transformers ``ViTModel`` (DeiT config) that ``encoders/theia.py`` builds, 64 px, patch 8, width 128,
 4 layers, 2 heads of 64 (DeiT's head width).  Teachers, frozen, loaded through their encoders' real loaders with
-the small profile's settings from this weights root: clip-small, dinov2-small, vc1-small (each an 8x8 map of
-spatial tokens at 64 px).  As in Theia, only spatial tokens are distilled (CLS dropped): one translator per
+the small profile's settings from this weights root: dinov2-small (an 8x8 map of spatial tokens at 64 px) and
+the SD-VAE small's latents (16x16x4), the two whose features beat their random twins by the most.  As in Theia, only spatial tokens are distilled (CLS dropped): one translator per
 teacher (a token-wise MLP) maps the student's spatial tokens to that teacher's features, which are standardised
 per channel (mean and std measured on ``STATS_FRAMES`` training frames before training); the loss is, summed
 over teachers, (1 - cosine similarity) + smooth-L1 between translated and normalised teacher tokens.
 Shipped: ``model.safetensors`` in the key layout of Theia's checkpoints (``backbone.model.*`` the ViT,
 ``translator.translators.<teacher>.*`` the heads, which the ``theia`` encoder drops).
 
-Probe (results/probe/theia): 0.396 vs its random twin's 0.402, 6/12 tasks; its teachers' own gains over their
-twins are small, so there is little to inherit.  Tried and not shipped: sd15-small, the best probed
+Probe (results/probe/theia, twins seeds 0-2): 0.417 vs its twins' 0.398, 9/12 tasks, over raw pixels' 0.403.
+Distilled from clip-small, dinov2-small and vc1-small instead (shipped until stop 26) it probed 0.396 vs 0.402
+(6/12): CLIP's and VC-1's own gains over their twins are small, so there was little to inherit.  Tried and not
+shipped: sd15-small, the best probed
 representation (0.442), as a fourth teacher (its null-condition d+m map, 4x4 at 64 px), 300 steps: 0.388 vs
 0.405 (twin seeds 0, 1), 6/12, reacher 0.069 (the student's tokens follow SD's coarse map and lose the arm).
 """
@@ -31,7 +33,10 @@ from pretraining.recipes._base import RecipeConfig
 STUDENT = dict(hidden_size=128, num_hidden_layers=4, num_attention_heads=2, intermediate_size=512, patch_size=8,
                image_size=64)
 #: Teacher (registered encoder name) -> the recipe whose weights it loads.
-TEACHERS = {"clip": "clip-small", "dinov2-small": "dinov2-small", "vc1": "vc1-small"}
+#: The two teachers that learned the most here (probe gain over their random twins: SD-VAE small's latents
+#: +0.10, DINOv2 small +0.04; CLIP and VC-1 small +0.01).  Theia's own teachers (CLIP, DINOv2, ViT, SAM, Depth
+#: Anything) have no small stand-in here besides CLIP and DINOv2.
+TEACHERS = {"dinov2-small": "dinov2-small", "sd-vae": "sd15-small"}
 TRANSLATOR_WIDTH = 256
 STATS_FRAMES = 512
 FILE = "model.safetensors"
