@@ -165,14 +165,25 @@ def _probe_folder(folder: Path, root: Path, files: Path) -> list[str]:
             parts.append(f'<p class="warn">{html.escape(name + path.name)}: unreadable ({html.escape(str(e))})</p>')
             continue
         parts += [f"<h3>{html.escape(name + path.name)}</h3>", frame_html(df)]
-    images = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if images:
-        target = files / "probe" / folder.relative_to(root)
-        target.mkdir(parents=True, exist_ok=True)
-        for path in images:
-            shutil.copyfile(path, target / path.name)
-            src = "/".join([files.name, "probe", *folder.relative_to(root).parts, path.name])
-            parts.append(_figure(src, f"probe {name}{path.name}"))
+    sub = "/".join(["probe", *folder.relative_to(root).parts])
+    return parts + _copied_figures(files, sub, [(p, p.name, f"probe {name}{p.name}") for p in _images_in(folder)])
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES) \
+        if folder.is_dir() else []
+
+
+def _copied_figures(files: Path, sub: str, images: list[tuple[Path, str, str]]) -> list[str]:
+    """Each (source, name, caption) copied into the page's ``files/<sub>/`` and shown as a figure from there."""
+    if not images:
+        return []
+    target = files / sub
+    target.mkdir(parents=True, exist_ok=True)
+    parts = []
+    for path, name, caption in images:
+        shutil.copyfile(path, target / name)
+        parts.append(_figure(f"{files.name}/{sub}/{name}", caption))
     return parts
 
 
@@ -198,29 +209,16 @@ def _attention_section(results_dir: Path, profile: str, files: Path) -> str:
     images = _attention_images(results_dir, profile)
     if not images:
         return ""
-    parts = ['<h2 id="attention">Attention</h2>']
-    target = files / "attention"
-    target.mkdir(parents=True, exist_ok=True)
-    for i, path in enumerate(images):
-        name = f"{i:03d}-{path.name}"
-        shutil.copyfile(path, target / name)
-        parts.append(_figure(f"{files.name}/attention/{name}", str(path.relative_to(results_dir))))
-    return "\n".join(parts)
+    return "\n".join(['<h2 id="attention">Attention</h2>'] + _copied_figures(
+        files, "attention", [(p, f"{i:03d}-{p.name}", str(p.relative_to(results_dir))) for i, p in enumerate(images)]))
 
 
 def _figures_section(results_dir: Path, profile: str, files: Path) -> str:
-    folder = results_dir / FIGURES_DIR / profile
-    images = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES) \
-        if folder.is_dir() else []
+    images = _images_in(results_dir / FIGURES_DIR / profile)
     if not images:
         return ""
-    target = files / "figures"
-    target.mkdir(parents=True, exist_ok=True)
-    parts = ['<h2 id="figures">Figures</h2>']
-    for path in images:
-        shutil.copyfile(path, target / path.name)
-        parts.append(_figure(f"{files.name}/figures/{path.name}", str(path.relative_to(results_dir))))
-    return "\n".join(parts)
+    return "\n".join(['<h2 id="figures">Figures</h2>'] + _copied_figures(
+        files, "figures", [(p, p.name, str(p.relative_to(results_dir))) for p in images]))
 
 
 def _counts(values: Iterable[str]) -> str:

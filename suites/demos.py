@@ -303,16 +303,16 @@ def verify_demos(spec, demos: DemoSet, episodes: int | None = None, atol: float 
     then = demos.meta.get("versions") or {}
     # Packages the recording names (older demo files predate robosuite's entry; MetaWorld's never needed it).
     version_changes = {k: (then[k], now.get(k)) for k in REPLAY_PACKAGES if k in then and then[k] != now.get(k)}
-    recorded = demos.meta.get("float_kernels")
+    recorded, here = demos.meta.get("float_kernels"), cpu_capability()
     ok = worst <= atol
     # Last bits amplified by contacts grow out of the tolerance step by step; changed code jumps past it.
     gradual = drift_from is not None and drift_from > 0 and first_error <= DRIFT_ONSET_MAX
     cpu_drift = (not ok and type(spec).replay_depends_on_cpu and checksum_ok and not version_changes
-                 and recorded != cpu_capability() and gradual)
+                 and recorded != here and gradual)
     return {"task": spec.name, "max_state_error": worst, "ok": ok, "checksum_ok": checksum_ok,
             "drift_from": drift_from, "drift_onset_error": first_error, "cpu_drift": cpu_drift,
             "version_changes": version_changes,
-            "float_kernels": {"recorded": recorded, "here": cpu_capability()}}
+            "float_kernels": {"recorded": recorded, "here": here}}
 
 
 def with_meta(demos: DemoSet, **extra) -> DemoSet:

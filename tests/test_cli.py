@@ -28,11 +28,11 @@ def bench(*args, cwd=None):
     (["probe", "--rows", "siglp"], "unknown --rows 'siglp'"),
     # found by a second bad-input audit: each was ignored, a traceback, or a misleading fix
     (["probe", "--task", "libero-long-multitask"], "the pretraining corpus has no frames of task"),
-    (["probe", "--out", ""], "empty --out"),
+    (["probe", "--out", ""], "--out is empty"),
     (["probe", "--profile", "paper"], "the probe reads the small backbones pretrained here: use --profile small"),
     (["pretrain", "--list", "nosuch"], "--list takes no names"),
     (["pretrain", "--list", "--steps", "5"], "--list takes no --steps"),
-    (["pretrain", "clip-small", "--out", ""], "empty --out"),
+    (["pretrain", "clip-small", "--out", ""], "--out is empty"),
     (["expert", "list", "--force"], "--force applies to `bench expert train`"),
     (["figure", "fig9", "--list"], "takes no name"),
     (["perf", "--device", "cudax"], "unknown device 'cudax'"),

@@ -48,8 +48,10 @@ def run(args) -> int:
     from bench.registry import RECIPES
     from pretraining.weights import CARD, WEIGHTS_ROOT, write_card
 
-    if args.out is not None and not args.out.strip():
-        raise UserError("empty --out", "give a weights root folder, or leave --out out for weights/")
+    if args.out is not None:  # an empty one would fall back to weights/ unasked
+        from bench.io import require_path
+
+        require_path(args.out, "--out")
     root = Path(args.out) if args.out else WEIGHTS_ROOT
     if args.list and (args.names or args.steps is not None or args.force):
         extra = "names" if args.names else ("--steps" if args.steps is not None else "--force")

@@ -55,8 +55,10 @@ def run(args) -> int:
         if t not in TASK_NAMES:  # a registered task the corpus has no frames of (LIBERO, a multi-task run)
             raise UserError(f"the pretraining corpus has no frames of task {t!r}",
                             f"probe one of the corpus's tasks: {', '.join(TASK_NAMES)}")
-    if args.out is not None and not args.out.strip():
-        raise UserError("empty --out", "give a folder, or leave --out out for results/probe")
+    if args.out is not None:  # an empty one would fall back to results/probe unasked
+        from bench.io import require_path
+
+        require_path(args.out, "--out")
     try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:
