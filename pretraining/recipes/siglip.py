@@ -37,7 +37,13 @@ after blocks 1-4 and 0.383 after the post norm, while its twins stay 0.385-0.398
 block drops some of the state.  Nor the starting point (transformers' SigLIP init probes 0.382, the twins' PyTorch
 per-layer defaults 0.391): trained from the twins' own init (``bench.probe.randomize``, seed 0), 0.386 vs 0.391
 (seeds 0-2), 6/12.  Nor SigLIP's own regime of larger batches (256 pairs x 125 steps, the same samples as 64 x 500,
-more negatives a step): 0.361 vs the twins' 0.391 (seeds 0-2), 4/12, walker-walk 0.088.
+more negatives a step): 0.361 vs the twins' 0.391 (seeds 0-2), 4/12, walker-walk 0.088.  Nor SigLIP 2's LocCa
+referring expressions with the simulator's points for its boxes (each moving body's origin projected through the
+task's camera from the frame's stored state, checked against rendered frames; the body's name, through the
+text tower, queries the patch tokens in one cross-attention block and names the point as 2 x 32 coordinate
+tokens, the crop applied to the points; from the start): 4 bodies a frame at weight 1 (its loss 3.47 -> 2.4),
+0.370 vs the twin's 0.389 (seed 0); 8 bodies at weight 4 (loss -> 2.1), 0.360, 4/12, most lost on button-press
+(0.710 vs 0.816) and drawer-open (0.621 vs 0.745).  Localising the bodies did not keep the state in the tokens.
 """
 from __future__ import annotations
 
