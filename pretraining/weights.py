@@ -32,11 +32,13 @@ def folder_files(folder: Path) -> list[Path]:
 
 
 def write_card(folder: Path, name: str, recipe: dict, log: list[dict], summary: dict, corpus: dict,
-               description: str) -> dict:
+               description: str, commit: str | None = None) -> dict:
+    """``commit``: the code's git commit when training started (default: now).  Read after training, it would
+    end in -dirty whenever the new weights replace tracked ones."""
     folder = Path(folder)
     files = {str(p.relative_to(folder)): {"sha256": sha256(p), "bytes": p.stat().st_size} for p in folder_files(folder)}
     card = {"name": name, "description": description, "recipe": recipe, "corpus": corpus, "summary": summary,
-            "final_log": log[-1] if log else {}, "files": files, "git_commit": git_commit(),
+            "final_log": log[-1] if log else {}, "files": files, "git_commit": commit or git_commit(),
             "versions": package_versions(), "machine": machine(),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "regenerate": f"bench pretrain {name}"}

@@ -408,3 +408,29 @@ def test_probing_a_subset_never_overwrites_the_full_table():
     assert output_folder("theia", None) == full / "theia"
     assert output_folder("clip,siglip", None) == full / "clip+siglip"
     assert str(output_folder("clip", "/tmp/x")) == "/tmp/x"
+
+
+def test_pretrain_command_writes_weights_card_and_curve(tmp_path, monkeypatch):
+    """`bench pretrain NAME --steps N --out DIR` end to end (on the toy pool): weights, loss curve and a card
+    whose checksums verify and whose git commit is the code's before training, not after the weights it
+    wrote (retrained shipped weights replace tracked files, which would read as -dirty)."""
+    from bench import provenance
+    from bench.cli import main
+    from pretraining import data
+    from pretraining.weights import verify_folder
+
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(data, "train_pool", lambda *a, **k: toy_pool())
+    calls = []
+
+    def commit():  # the tree turns dirty once weights are written, as it does when shipped ones are retrained
+        calls.append(any((tmp_path / "w").rglob("*.pth")))
+        return "c0ffee-dirty" if calls[-1] else "c0ffee"
+
+    monkeypatch.setattr(provenance, "git_commit", commit)
+    assert main(["pretrain", "vc1-small", "--steps", "3", "--out", str(tmp_path / "w")]) == 0
+    out = tmp_path / "w" / "vc1-small"
+    card = json.loads((out / "card.json").read_text())
+    assert card["git_commit"] == "c0ffee" and "git commit c0ffee\n" in (out / "MODEL_CARD.md").read_text()
+    assert card["summary"]["steps"] == 3 and (out / "loss.png").is_file()
+    verify_folder(out)

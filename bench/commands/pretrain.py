@@ -91,6 +91,9 @@ def run(args) -> int:
                                 f"train it first or with it: bench pretrain {dep} {name}"
                                 + (f" --out {args.out}" if args.out else ""))
     check_writable_dir(root, "--out")
+    from bench import provenance
+
+    commit = provenance.git_commit()  # before any weights are written: retrained shipped ones would read as -dirty
     for name in order(names):
         cfg = RECIPES.get(name)
         if args.steps is not None:
@@ -109,6 +112,6 @@ def run(args) -> int:
         plot_losses(log, out / "loss.png", f"{name}: training loss", keys)
         write_log(log, out / "loss.json")
         write_card(out, name, cfg.to_dict(), log, summary, {"module": "pretraining/corpus.py", "size": cfg.size},
-                   type(cfg).description)
+                   type(cfg).description, commit=commit)
         print(f"pretrain {name}: done in {time.time() - t0:.0f} s -> {out}", flush=True)
     return 0
