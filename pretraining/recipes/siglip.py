@@ -44,6 +44,10 @@ text tower, queries the patch tokens in one cross-attention block and names the 
 tokens, the crop applied to the points; from the start): 4 bodies a frame at weight 1 (its loss 3.47 -> 2.4),
 0.370 vs the twin's 0.389 (seed 0); 8 bodies at weight 4 (loss -> 2.1), 0.360, 4/12, most lost on button-press
 (0.710 vs 0.816) and drawer-open (0.621 vs 0.745).  Localising the bodies did not keep the state in the tokens.
+Nor a tower trained mostly by the dense losses (both from the start, the sigmoid loss's weight cut to 0.1 / 0.3;
+at 0.1 the sigmoid loss still falls to 3.97 by step 350, the shipped run's 3.88): 0.365 (6/12) / 0.357 (3/12) vs
+the twin's 0.389 (seed 0), walker-walk 0.083 and reacher 0.133 at 0.1: the self-distillation of SigLIP 2 on these
+frames loses the state too, where DINO's own recipe (dinov2-small) gains.
 """
 from __future__ import annotations
 
