@@ -434,3 +434,33 @@ def test_pretrain_command_writes_weights_card_and_curve(tmp_path, monkeypatch):
     assert card["git_commit"] == "c0ffee" and "git commit c0ffee\n" in (out / "MODEL_CARD.md").read_text()
     assert card["summary"]["steps"] == 3 and (out / "loss.png").is_file()
     verify_folder(out)
+
+
+def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, monkeypatch):
+    """`bench probe --weights siglip=DIR`: a copy of the shipped weights probes exactly as they do, a changed
+    copy differently (its twin, re-initialised, the same), and probe.json names the folder it read."""
+    from safetensors.torch import load_file, save_file
+
+    from bench.cli import main
+
+    monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})  # enough held-out frames for R^2 above 0
+
+    same, changed = tmp_path / "same", tmp_path / "changed"
+    shutil.copytree(REPO_ROOT / "weights" / "siglip-small", same)
+    shutil.copytree(same, changed)
+    state = load_file(str(changed / "model.safetensors"))
+    key = next(k for k in state if "patch_embedding.weight" in k)
+    state[key] = state[key].flip(0).contiguous()  # other filters, same shapes
+    save_file(state, str(changed / "model.safetensors"), metadata={"format": "pt"})
+    (changed / "card.json").unlink()  # its checksums no longer hold
+    base = ["probe", "--rows", "siglip", "--task", "reacher-easy", "--seeds", "0"]
+    summaries = {}
+    for name, extra in (("shipped", []), ("same", ["--weights", f"siglip={same}"]),
+                        ("changed", ["--weights", f"siglip={changed}"])):
+        assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+        summaries[name] = json.loads((tmp_path / name / "probe.json").read_text())
+    r2 = {n: {row: v["reacher-easy"] for row, v in s["summary"].items()} for n, s in summaries.items()}
+    assert r2["same"] == r2["shipped"]
+    assert r2["changed"]["SigLIP small"] != r2["shipped"]["SigLIP small"]
+    assert r2["changed"]["SigLIP small, random twin"] == r2["shipped"]["SigLIP small, random twin"]
+    assert summaries["changed"]["weights"] == {"siglip": str(changed)} and summaries["shipped"]["weights"] == {}

@@ -16,7 +16,37 @@ def add_parser(sub):
     p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
     p.add_argument("--out", default=None,
                    help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
+    p.add_argument("--weights", action="append", default=[], metavar="ENCODER=PATH",
+                   help="probe these weights for ENCODER instead of the profile's, e.g. siglip=/tmp/w/siglip-small "
+                        "after `bench pretrain siglip-small --out /tmp/w` (repeatable; needs --out)")
     return p
+
+
+def with_weights(prof, given: list[str], rows, out):
+    """``prof`` with each ``--weights ENCODER=PATH`` as that encoder's weights, paths made absolute; UserError
+    on a malformed item, an encoder no probed row reads, or no ``--out`` (results/probe holds the numbers of
+    the shipped weights)."""
+    import dataclasses
+    from pathlib import Path
+
+    from bench.errors import UserError
+
+    if not given:
+        return prof
+    if out is None:
+        raise UserError("--weights without --out", "give --out DIR: results/probe keeps the shipped weights' numbers")
+    probed = sorted({r.encoder for r in rows})
+    settings = dict(prof.encoder_settings)
+    for item in given:
+        name, sep, path = item.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise UserError(f"bad --weights {item!r}", "give ENCODER=PATH, e.g. --weights siglip=/tmp/w/siglip-small")
+        name = name.strip()
+        if name not in probed:
+            raise UserError(f"--weights {item!r}: no probed row reads encoder {name!r}",
+                            f"name one of {', '.join(probed)}, or add its rows to --rows")
+        settings[name] = {**settings.get(name, {}), "weights": str(Path(path.strip()).expanduser().resolve())}
+    return dataclasses.replace(prof, encoder_settings=settings)
 
 
 def output_folder(rows: str, out: str | None):
@@ -80,10 +110,13 @@ def run(args) -> int:
         rows += [r for r in picked if r not in rows]
     from bench.build import profile_encoder
 
+    given = {item.partition("=")[0].strip() for item in args.weights}
+    prof = with_weights(prof, args.weights, rows, args.out)
     for row in rows:  # missing weights fail before any work
         report = profile_encoder(row.encoder, prof).weights_report()
         if not report.get("found"):
             raise UserError(f"no weights for {row.label}: {report.get('problem', report.get('looks_in'))}",
+                            f"check the path given to --weights {row.encoder}=..." if row.encoder in given else
                             "run `bench pretrain all` (or git checkout -- weights/)" if prof.name == "small" else
                             f"the probe reads the small backbones pretrained here: use --profile small (profile "
                             f"{prof.name!r} needs weights this project cannot make)")
@@ -107,12 +140,14 @@ def run(args) -> int:
     caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
                f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
-               "Regenerate: `bench probe`.")
+               + (f"Weights given: {', '.join(sorted(args.weights))}. " if args.weights else "")
+               + "Regenerate: `bench probe`.")
     write_text(out / "probe.md", probe.markdown(summary, tasks, caption) + "\n" + "\n".join(win_lines) + "\n")
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
     write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "summary": summary,
+                                    "weights": {n: prof.encoder_settings[n]["weights"] for n in sorted(given)},
                                     "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
                                     "protocol": probe.__doc__})
     print("\n".join(win_lines))
