@@ -23,20 +23,20 @@ def add_parser(sub):
 
 
 def with_weights(prof, given: list[str], rows, out):
-    """``prof`` with each ``--weights ENCODER=PATH`` as that encoder's weights, paths made absolute; UserError
-    on a malformed item, an encoder no probed row reads, or no ``--out`` (results/probe holds the numbers of
-    the shipped weights)."""
+    """(``prof`` with each ``--weights ENCODER=PATH`` as that encoder's weights, {encoder: absolute path});
+    UserError on a malformed item, an encoder no probed row reads, or no ``--out`` (results/probe holds the
+    numbers of the shipped weights)."""
     import dataclasses
     from pathlib import Path
 
     from bench.errors import UserError
 
     if not given:
-        return prof
+        return prof, {}
     if out is None:
         raise UserError("--weights without --out", "give --out DIR: results/probe keeps the shipped weights' numbers")
     probed = sorted({r.encoder for r in rows})
-    settings = dict(prof.encoder_settings)
+    settings, paths = dict(prof.encoder_settings), {}
     for item in given:
         name, sep, path = item.partition("=")
         if not sep or not name.strip() or not path.strip():
@@ -45,8 +45,9 @@ def with_weights(prof, given: list[str], rows, out):
         if name not in probed:
             raise UserError(f"--weights {item!r}: no probed row reads encoder {name!r}",
                             f"name one of {', '.join(probed)}, or add its rows to --rows")
-        settings[name] = {**settings.get(name, {}), "weights": str(Path(path.strip()).expanduser().resolve())}
-    return dataclasses.replace(prof, encoder_settings=settings)
+        paths[name] = str(Path(path.strip()).expanduser().resolve())
+        settings[name] = {**settings.get(name, {}), "weights": paths[name]}
+    return dataclasses.replace(prof, encoder_settings=settings), dict(sorted(paths.items()))
 
 
 def output_folder(rows: str, out: str | None):
@@ -110,8 +111,7 @@ def run(args) -> int:
         rows += [r for r in picked if r not in rows]
     from bench.build import profile_encoder
 
-    given = {item.partition("=")[0].strip() for item in args.weights}
-    prof = with_weights(prof, args.weights, rows, args.out)
+    prof, given = with_weights(prof, args.weights, rows, args.out)
     for row in rows:  # missing weights fail before any work
         report = profile_encoder(row.encoder, prof).weights_report()
         if not report.get("found"):
@@ -147,7 +147,7 @@ def run(args) -> int:
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
     write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "summary": summary,
-                                    "weights": {n: prof.encoder_settings[n]["weights"] for n in sorted(given)},
+                                    "weights": given,
                                     "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
                                     "protocol": probe.__doc__})
     print("\n".join(win_lines))
