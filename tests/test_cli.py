@@ -119,3 +119,25 @@ def test_a_results_dir_under_a_dangling_symlink_is_refused_before_any_work(tmp_p
     out = bench("run", "--task", "hammer", "--method", "state-oracle", "--results-dir", str(tmp_path / "link" / "r"))
     assert out.returncode == 2 and "is a symlink to nothing" in out.stderr, out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["probe"],
+    ["probe", "--seeds", "0"],
+    ["probe", "--rows", "clip,vc1,dinov2-base,siglip,sd-vae,theia", "--seeds", "0,1,2", "--out", "results/probe/twins"],
+    ["probe", "--task", "reacher-easy", "--task", "pen,relocate", "--rows", "siglip", "--seeds", "0",
+     "--out", "/tmp/a dir", "--weights", "siglip=/tmp/w x/siglip-small"],
+])
+def test_probe_caption_names_the_command_that_regenerates_it(argv):
+    """The "Regenerate:" command in a probe table's caption parses back to the arguments that made it (a table
+    made with --seeds 0 does not claim the default seeds)."""
+    import shlex
+
+    from bench.cli import build_parser
+    from bench.commands.probe import regenerate_command
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    command = shlex.split(regenerate_command(args))
+    assert command[0] == "bench" and parser.parse_args(command[1:]) == args
+    assert regenerate_command(parser.parse_args(["probe"])) == "bench probe"

@@ -464,3 +464,6 @@ def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, mon
     assert r2["changed"]["SigLIP small"] != r2["shipped"]["SigLIP small"]
     assert r2["changed"]["SigLIP small, random twin"] == r2["shipped"]["SigLIP small, random twin"]
     assert summaries["changed"]["weights"] == {"siglip": str(changed)} and summaries["shipped"]["weights"] == {}
+    caption = (tmp_path / "changed" / "probe.md").read_text().splitlines()[0]
+    assert caption.endswith(f"Regenerate: `bench probe --task reacher-easy --rows siglip --seeds 0 --out "
+                            f"{tmp_path / 'changed'} --weights siglip={changed}`.")

@@ -5,21 +5,45 @@ bench/probe.py for the protocol.
 """
 from __future__ import annotations
 
+DEFAULTS = {"profile": "small", "rows": "all", "seeds": "0,1"}
+
 
 def add_parser(sub):
     p = sub.add_parser("probe", help="ridge probes from frozen features to the simulator state (pretrained vs random)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--profile", default="small", help="profile whose encoder weights are probed (default small)")
+    p.add_argument("--profile", default=DEFAULTS["profile"], help="profile whose encoder weights are probed (default small)")
     p.add_argument("--task", action="append", default=None, help="tasks (repeatable; default all twelve)")
-    p.add_argument("--rows", default="all", help="all | backbones | sd (SD per layer and timestep) | encoder names "
+    p.add_argument("--rows", default=DEFAULTS["rows"], help="all | backbones | sd (SD per layer and timestep) | encoder names "
                    "(their pretrained and random rows), comma-separated")
-    p.add_argument("--seeds", default="0,1", help="seeds of the random twins (default 0,1)")
+    p.add_argument("--seeds", default=DEFAULTS["seeds"], help="seeds of the random twins (default 0,1)")
     p.add_argument("--out", default=None,
                    help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
     p.add_argument("--weights", action="append", default=[], metavar="ENCODER=PATH",
                    help="probe these weights for ENCODER instead of the profile's, e.g. siglip=/tmp/w/siglip-small "
                         "after `bench pretrain siglip-small --out /tmp/w` (repeatable; needs --out)")
     return p
+
+
+def regenerate_command(args) -> str:
+    """The ``bench probe`` command line that writes this output again: every flag that differs from its default,
+    in the parser's order (a caption's "Regenerate:" line, so a table made with --seeds 0 does not claim the
+    default seeds)."""
+    import shlex
+
+    parts = ["bench", "probe"]
+    for flag in ("profile",):
+        if getattr(args, flag) != DEFAULTS[flag]:
+            parts += [f"--{flag}", getattr(args, flag)]
+    for t in args.task or []:
+        parts += ["--task", t]
+    for flag in ("rows", "seeds"):
+        if getattr(args, flag) != DEFAULTS[flag]:
+            parts += [f"--{flag}", getattr(args, flag)]
+    if args.out is not None:
+        parts += ["--out", args.out]
+    for w in args.weights:
+        parts += ["--weights", w]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def with_weights(prof, given: list[str], rows, out):
@@ -141,7 +165,7 @@ def run(args) -> int:
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
                f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
                + (f"Weights given: {', '.join(sorted(args.weights))}. " if args.weights else "")
-               + "Regenerate: `bench probe`.")
+               + f"Regenerate: `{regenerate_command(args)}`.")
     write_text(out / "probe.md", probe.markdown(summary, tasks, caption) + "\n" + "\n".join(win_lines) + "\n")
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
