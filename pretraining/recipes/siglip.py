@@ -47,7 +47,13 @@ tokens, the crop applied to the points; from the start): 4 bodies a frame at wei
 Nor a tower trained mostly by the dense losses (both from the start, the sigmoid loss's weight cut to 0.1 / 0.3;
 at 0.1 the sigmoid loss still falls to 3.97 by step 350, the shipped run's 3.88): 0.365 (6/12) / 0.357 (3/12) vs
 the twin's 0.389 (seed 0), walker-walk 0.083 and reacher 0.133 at 0.1: the self-distillation of SigLIP 2 on these
-frames loses the state too, where DINO's own recipe (dinov2-small) gains.
+frames loses the state too, where DINO's own recipe (dinov2-small) gains.  Nor CLIP's class-token pooling in
+place of the attention-pooling head (whose loss reaches every last-block token, where a class token's leaves the
+last block's patch outputs outside it; CLIP small gains over its twins): a learned token prepended to the patch
+embeddings by a forward hook, its post-normed output through a linear map as the image embedding, SigLIP 2's
+dense losses on the patch tokens as shipped (sigmoid 4.03 at step 500, 494 s): 0.351 read as shipped, without
+the token (SiglipVisionModel has none), and 0.364 with it prepended at probing, vs the twin's 0.389 (seed 0),
+5/12 both.
 """
 from __future__ import annotations
 
