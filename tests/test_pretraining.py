@@ -377,18 +377,59 @@ def test_random_twin_differs_but_keeps_shapes():
     assert not torch.equal(before["blocks.0.attn.qkv.weight"], after["blocks.0.attn.qkv.weight"])
 
 
-def test_checkpoint_of_other_settings_is_set_aside(tmp_path, monkeypatch, capsys):
+def test_a_resume_point_of_other_settings_or_code_is_never_resumed(tmp_path, monkeypatch, capsys):
+    """Each (settings, pretraining code) has its own resume point: a finished run's checkpoint is not resumed by
+    a run of other settings, nor by the same settings under edited recipe code (it would be exported as it is,
+    the old code's weights under the new code's card), and the other run's checkpoint is kept."""
     from bench.registry import RECIPES
+    from pretraining.recipes import _base
 
     monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache"))
     pool = toy_pool()
+    out = tmp_path / "w" / "vc1-small"
     first = dataclasses.replace(RECIPES.get("vc1-small"), steps=4, batch=8, warmup=2)
-    first.run(tmp_path / "w" / "vc1-small", pool=pool)
+    first.run(out, pool=pool)
+    done = first.workdir(out) / "checkpoint.pt"
+    assert done.is_file() and "resuming" not in capsys.readouterr().err
+    first.run(out, pool=pool)  # the same settings and code: the finished run is its own
+    assert "resuming at step 4/4" in capsys.readouterr().err
     second = dataclasses.replace(first, steps=6, lr=5e-4)  # other settings, same shapes
-    log = second.run(tmp_path / "w" / "vc1-small", pool=pool)["log"]
-    assert "from other settings" in capsys.readouterr().err
-    assert list((second.workdir()).glob("checkpoint.corrupt-*.pt"))
-    assert log[0]["step"] <= 5  # trained from step 0, not resumed at step 4
+    second.run(out, pool=pool)
+    assert "resuming" not in capsys.readouterr().err and done.is_file()
+    monkeypatch.setattr(_base, "code_digest", lambda: "edited recipe code")
+    first.run(out, pool=pool)
+    assert "resuming" not in capsys.readouterr().err and done.is_file()
+    assert first.workdir(out) != done.parent
+
+
+def test_a_resume_point_is_keyed_on_the_weights_a_recipe_reads(tmp_path):
+    """sd15-small reads clip-small's text tower from its sibling folder: retrained text weights (another card)
+    are another run."""
+    from bench.registry import RECIPES
+
+    cfg = RECIPES.get("sd15-small")
+    out = tmp_path / "w" / "sd15-small"
+    (tmp_path / "w" / "clip-small").mkdir(parents=True)
+    before = cfg.workdir(out)
+    (tmp_path / "w" / "clip-small" / "card.json").write_text('{"files": {"a": 1}}')
+    first = cfg.workdir(out)
+    (tmp_path / "w" / "clip-small" / "card.json").write_text('{"files": {"a": 2}}')
+    assert len({before, first, cfg.workdir(out)}) == 3
+    assert cfg.workdir(out) == cfg.workdir(out)
+
+
+def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(tmp_path, monkeypatch, capsys):
+    from bench.registry import RECIPES
+
+    monkeypatch.setenv("ORCA_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "w" / "vc1-small"
+    cfg = dataclasses.replace(RECIPES.get("vc1-small"), steps=4, batch=8, warmup=2)
+    ckpt = cfg.workdir(out) / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"truncated")
+    cfg.run(out, pool=toy_pool())
+    assert "checkpoint unreadable" in capsys.readouterr().err
+    assert list(ckpt.parent.glob("checkpoint.corrupt-*.pt")) and (out / "vc1_small.pth").is_file()
 
 
 def test_seed_spread_names_the_twin_seeds_range():
@@ -434,6 +475,8 @@ def test_pretrain_command_writes_weights_card_and_curve(tmp_path, monkeypatch):
     assert card["git_commit"] == "c0ffee" and "git commit c0ffee\n" in (out / "MODEL_CARD.md").read_text()
     assert card["summary"]["steps"] == 3 and (out / "loss.png").is_file()
     verify_folder(out)
+    # The weights are the result: the finished resume point is gone, so a later run trains rather than re-exports.
+    assert not list((tmp_path / "cache" / "pretrain" / "vc1-small").glob("*/checkpoint.pt"))
 
 
 def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, monkeypatch):

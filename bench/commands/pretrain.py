@@ -4,12 +4,15 @@ Each recipe trains one backbone family with its own objective on the pretraining
 tasks, pretraining/corpus.py), seeded, resuming after a kill, and writes ``weights/<name>/`` in the layout the
 real loader reads, with a model card, checksums and its loss curve.  ``corpus`` only builds the corpus.
 Recipes run in dependency order (sd15-small reads clip-small's text tower).  Finished weights whose card
-names the same recipe settings are kept unless ``--force``.
+names the same recipe settings are kept unless ``--force``.  A killed run resumes from its resume point in the
+cache, one per (recipe settings, pretraining and encoder code, the weights the recipe reads), so an edited
+recipe never resumes the old code's run; it is removed once the weights are written.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 
 
@@ -113,5 +116,7 @@ def run(args) -> int:
         write_log(log, out / "loss.json")
         write_card(out, name, cfg.to_dict(), log, summary, {"module": "pretraining/corpus.py", "size": cfg.size},
                    type(cfg).description, commit=commit)
+        # The weights are the result now; a finished resume point kept would only be re-exported by a later run.
+        shutil.rmtree(cfg.workdir(out), ignore_errors=True)
         print(f"pretrain {name}: done in {time.time() - t0:.0f} s -> {out}", flush=True)
     return 0

@@ -1,11 +1,29 @@
 """What every recipe config has: its budget, seed, frame size and the recipes it needs first."""
 from __future__ import annotations
 
+import functools
+import hashlib
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import ClassVar
 
 from bench.cache import cache_root
+
+#: The code a recipe's training runs: its own module, the trainer, the corpus, the encoders it builds or reads.
+CODE_DIRS = ("pretraining", "encoders")
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 of every ``.py`` file under CODE_DIRS (paths and bytes): a resume point written by other code
+    is another run's."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for d in CODE_DIRS:
+        for f in sorted((root / d).rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -23,8 +41,16 @@ class RecipeConfig:
     requires: ClassVar[tuple[str, ...]] = ()
     description: ClassVar[str] = ""
 
-    def workdir(self) -> Path:
-        return cache_root() / "pretrain" / self.name
+    def workdir(self, out: Path) -> Path:
+        """This run's resume point: one folder per (settings, pretraining code, the weights it reads from ``out``'s
+        siblings), so an edited recipe, other settings or retrained teachers never resume another run's
+        checkpoint (a finished one would be exported as it is), and runs of other settings keep theirs."""
+        from pretraining.weights import card_digest
+
+        key = {"recipe": self.to_dict(), "code": code_digest(),
+               "requires": {d: card_digest(Path(out).parent / d) for d in self.requires}}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
+        return cache_root() / "pretrain" / self.name / digest
 
     def to_dict(self) -> dict:
         return {"class": type(self).__name__, **asdict(self)}

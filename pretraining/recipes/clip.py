@@ -95,7 +95,7 @@ class ClipRecipe(RecipeConfig):
         heads.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
         ids = TextIds()
         trainer = Trainer(self.name, {"visual": visual, "text": text, "heads": heads}, self.steps, self.lr,
-                          self.seed, self.workdir(), warmup=self.warmup, identity=self.to_dict())
+                          self.seed, self.workdir(out), warmup=self.warmup, identity=self.to_dict())
 
         def loss_fn(step, g):
             idx = pool.batch(self.batch, g)

@@ -94,7 +94,7 @@ class DinoRecipe(RecipeConfig):
         initial = copy.deepcopy(student).requires_grad_(False)
         center = torch.zeros(1, PROTOTYPES)
         tr = Trainer(self.name, {"student": student, "teacher": teacher}, self.steps, self.lr, self.seed,
-                     self.workdir(), warmup=self.warmup, identity=self.to_dict(), weight_decay=0.04)
+                     self.workdir(out), warmup=self.warmup, identity=self.to_dict(), weight_decay=0.04)
         tr.params = [p for p in student.parameters() if p.requires_grad]
         tr.opt = torch.optim.AdamW(tr.params, lr=self.lr, weight_decay=0.04)
 

@@ -99,7 +99,7 @@ class MAERecipe(RecipeConfig):
             torch.manual_seed(self.seed)
             enc = build_encoder()
             dec = MAEDecoder(enc.patch_embed.num_patches, ENCODER["embed_dim"], ENCODER["patch_size"])
-        tr = Trainer(self.name, {"encoder": enc, "decoder": dec}, self.steps, self.lr, self.seed, self.workdir(),
+        tr = Trainer(self.name, {"encoder": enc, "decoder": dec}, self.steps, self.lr, self.seed, self.workdir(out),
                      warmup=self.warmup, identity=self.to_dict())
 
         def loss_fn(step, g):

@@ -64,7 +64,7 @@ class SD15Recipe(RecipeConfig):
             torch.manual_seed(self.seed)
             vae = AutoencoderKL(**VAE)
         vt = Trainer(f"{self.name}/vae", {"vae": vae}, self.vae_steps, self.vae_lr, self.seed,
-                     self.workdir() / "vae", warmup=self.warmup, identity=self.to_dict(), weight_decay=0.0)
+                     self.workdir(out) / "vae", warmup=self.warmup, identity=self.to_dict(), weight_decay=0.0)
 
         def vae_loss(step, g):
             x = to_float(pool.frames[pool.batch(self.vae_batch, g)]) * 2 - 1
@@ -101,7 +101,7 @@ class SD15Recipe(RecipeConfig):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed + 1)
             unet = UNet2DConditionModel(**UNET)
-        ut = Trainer(f"{self.name}/unet", {"unet": unet}, self.steps, self.lr, self.seed, self.workdir() / "unet",
+        ut = Trainer(f"{self.name}/unet", {"unet": unet}, self.steps, self.lr, self.seed, self.workdir(out) / "unet",
                      warmup=self.warmup, identity=self.to_dict(), ema=0.999, weight_decay=0.01)
 
         def unet_loss(step, g):

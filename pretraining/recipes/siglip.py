@@ -161,7 +161,7 @@ class SiglipRecipe(RecipeConfig):
         bias = nn.ParameterDict({"t": nn.Parameter(torch.tensor(math.log(10.0))), "b": nn.Parameter(torch.tensor(-10.0))})
         ids = TextIds()
         tr = Trainer(self.name, {"tower": tower, "text": text, "bias": bias, "teacher": teacher}, self.steps,
-                     self.lr, self.seed, self.workdir(), warmup=self.warmup, identity=self.to_dict())
+                     self.lr, self.seed, self.workdir(out), warmup=self.warmup, identity=self.to_dict())
         dense_start = int(round(self.dense_from * self.steps))
         n_patch = (VISION["image_size"] // VISION["patch_size"]) ** 2
         norm = lambda v: normalise(v, (0.5,) * 3, (0.5,) * 3)  # noqa: E731

@@ -131,7 +131,7 @@ class TheiaRecipe(RecipeConfig):
             student = build_vit("full", STUDENT)
             heads = Translators(STUDENT["hidden_size"], {k: int(mu.shape[0]) for k, (mu, _) in stats.items()})
         tr = Trainer(self.name, {"student": student, "translator": heads}, self.steps, self.lr, self.seed,
-                     self.workdir(), warmup=self.warmup,
+                     self.workdir(out), warmup=self.warmup,
                      identity={**self.to_dict(), "teachers": TEACHERS})  # a resume point of other teachers is stale
 
         def loss_fn(step, g):
