@@ -27,8 +27,8 @@ DEFAULT_COUNT = {"dmc": 7, "metaworld": 8, "adroit": 4, "libero": 10}
 def add_parser(sub):
     p = sub.add_parser("demos", help="generate, verify or import expert demonstrations",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("action", nargs="?", choices=["import"], help="`import FILE --task TASK`: an official CortexBench pickle")
-    p.add_argument("file", nargs="?", help="the pickle to import")
+    p.add_argument("action", nargs="?", choices=["import"], help="`import FILE --task TASK`: an official CortexBench pickle or a LIBERO <task>_demo.hdf5")
+    p.add_argument("file", nargs="?", help="the pickle (or LIBERO .hdf5) to import")
     p.add_argument("--suite", default=None, help=f"one of: {', '.join(SUITES)}, all (default: all)")
     p.add_argument("--task", action="append", default=None, help="task name (repeatable or comma-separated)")
     p.add_argument("--count", type=int, default=None,
@@ -49,7 +49,9 @@ def select_tasks(suite: str | None, tasks: list[str] | None) -> list:
 
     if suite is not None and suite != "all" and suite not in SUITES:
         raise unknown_name("suite", suite, SUITES + ("all",))
-    names = [n for t in (tasks or []) for n in t.split(",") if n]
+    names = [n for t in (tasks or []) for n in t.split(",") if n.strip()]
+    if tasks is not None and not names:  # an empty --task is not "every task": that is hours of planning
+        raise UserError(f"empty --task {','.join(tasks)!r}", "name a task (`bench list tasks`), or drop --task for all")
     if names:
         specs = [TASKS.get(n) for n in names]
         if suite not in (None, "all"):
@@ -145,6 +147,9 @@ def _summary(demos) -> dict:
 
 
 def _worker_init() -> None:
+    from bench.procs import die_with_parent
+
+    die_with_parent()  # a demos command stopped by SIGTERM (timeout, a scheduler) leaves no planner running
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -225,7 +230,9 @@ def _verify(specs, args, explicit: bool) -> int:
         ok = (r["ok"] or r["cpu_drift"]) and r["checksum_ok"]
         bad += int(not ok)
         status = "FAIL" if not ok else ("ok" if r["ok"] else "drift")
-        line = (f"{spec.name:22s} {status:5s} episodes {len(demos.episodes)} "
+        replayed = len(demos.episodes) if args.episodes is None else min(args.episodes, len(demos.episodes))
+        line = (f"{spec.name:22s} {status:5s} episodes {replayed}"
+                + (f" of {len(demos.episodes)}" if replayed != len(demos.episodes) else "") + " "
                 f"max state error {r['max_state_error']:.2e} checksum {'ok' if r['checksum_ok'] else 'MISMATCH'}")
         if r["cpu_drift"]:
             kernels = r["float_kernels"]
@@ -248,7 +255,7 @@ def _import(args) -> int:
     from suites.cortexbench import import_pickle, imported_path
 
     if not args.file:
-        raise UserError("`bench demos import` needs the pickle to import", "bench demos import FILE --task TASK")
+        raise UserError("`bench demos import` needs the file to import (a CortexBench .pickle or a LIBERO .hdf5)", "bench demos import FILE --task TASK")
     names = [n for t in (args.task or []) for n in t.split(",") if n]
     if len(names) != 1:
         raise UserError("`bench demos import` needs exactly one --task", "bench demos import FILE --task TASK")
@@ -286,6 +293,16 @@ def run(args) -> int:
     if not (0.0 <= args.action_noise < 10.0) or args.action_noise != args.action_noise:
         raise UserError(f"--action-noise {args.action_noise} is not a noise scale",
                         "give 0 (the plain expert) or a small positive number of action half-widths, e.g. 0.1")
+    # Flags of the other mode would be ignored: refuse them rather than run something else than asked.
+    generation = [f for f, given in (("--count", args.count is not None), ("--force", args.force),
+                                     ("--workers", args.workers is not None), ("--start-seed", args.start_seed != 0),
+                                     ("--action-noise", args.action_noise != 0.0)) if given]
+    if args.verify and generation:
+        raise UserError(f"{generation[0]} does not apply to --verify", f"drop {generation[0]} (--verify replays the "
+                        "stored demos; without it, bench demos generates them)")
+    if args.episodes is not None and not args.verify:
+        raise UserError("--episodes applies to --verify", "add --verify to replay K stored episodes, or give --count N "
+                        "to generate N")
     if args.verify:
         return _verify(specs, args, explicit=bool(args.task))
     missing = [s.name for s in specs if s.suite not in DEFAULT_COUNT and args.count is None]
