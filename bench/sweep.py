@@ -159,6 +159,7 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
     want_tasks = set(_pick(tasks, all_tasks, "task"))
     ov = tuple(sorted((overrides or {}).items()))
     runs, skipped, invalid, seen = [], [], [], set()
+    first_error: tuple[str, UserError] | None = None  # (task / method (n runs), its error): the refusal's text
     missing: dict[str, int] = {}  # "method 'x'" / "task 'y'" -> runs it keeps from running
     for grid in grids:
         for task in grid.tasks:
@@ -175,15 +176,20 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
                     try:
                         validate(task, method, seeds[0], profile, overrides or None)
                     except UserError as e:
-                        invalid.append(f"{task} / {method} ({len(seeds)} runs): {e.problem}"
-                                       + (f" -- {e.fix}" if e.fix else ""))
+                        label = f"{task} / {method} ({len(seeds)} run{'s' if len(seeds) != 1 else ''})"
+                        first_error = first_error or (label, e)
+                        invalid.append(f"{label}: {e.problem}" + (f" -- {e.fix}" if e.fix else ""))
                         continue
                 suite = TASKS.get(task).suite
                 for seed in seeds:
                     spec = RunSpec(task, suite, method, int(seed), profile, str(results_dir), ov, force)
                     (skipped if not force and _has_ok_record(spec) else runs).append(spec)
     if invalid and not runs and not skipped:
-        raise UserError(f"no run of this sweep can start: {invalid[0]}", "fix the settings, or see `bench list`")
+        k = len(invalid) - 1
+        others = f" (and {k} more task/method pair{'s' if k > 1 else ''})" if k else ""
+        label, e = first_error
+        raise UserError(f"no run of this sweep can start: {label}: {e.problem}{others}",
+                        e.fix or "fix the settings, or see `bench list`")
     unavailable = [f"{gap} is not registered ({n} runs)" for gap, n in missing.items()]
     return Plan(tuple(runs), tuple(skipped), tuple(unavailable), tuple(invalid))
 

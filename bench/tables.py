@@ -32,21 +32,32 @@ SUFFIX = {"markdown": "md", "latex": "tex", "csv": "csv"}
 def write_outputs(table: Table, formats: Iterable[str], results_dir: str | Path = "results",
                   compare: str | None = None, figure: bool = False) -> list[Path]:
     """Render ``formats`` (and the comparisons with the paper and with SCR, and the learning-curve and
-    bar figures) atomically under ``results/tables/<profile>/``; returns the paths written."""
+    bar figures) atomically under ``results/tables/<profile>/``; returns the paths written.  Every path is
+    checked before the first is written (UserError), so a blocked one leaves no table half rendered."""
+    from bench.errors import UserError
+    from bench.io import blocking_file, check_writable_dir
+
     out_dir = output_dir(results_dir, table.profile)
-    written = []
+    blocker = blocking_file(out_dir)
+    if blocker is not None:
+        raise UserError(f"the tables go in {str(out_dir)!r}, but {str(blocker)!r} is a file",
+                        "move or remove that file (bench table writes results-dir/tables/<profile>/)")
+    check_writable_dir(out_dir, "the tables folder")
+    texts = []
     for fmt in formats:
-        path = out_dir / f"{table.grid.name}.{SUFFIX[fmt]}"
-        write_text(path, RENDERERS[fmt](table))
-        written.append(path)
+        texts.append((out_dir / f"{table.grid.name}.{SUFFIX[fmt]}", RENDERERS[fmt]))
         if compare == "paper":
-            path = out_dir / f"{table.grid.name}-vs-paper.{SUFFIX[fmt]}"
-            write_text(path, COMPARE_RENDERERS[fmt](table))
-            written.append(path)
+            texts.append((out_dir / f"{table.grid.name}-vs-paper.{SUFFIX[fmt]}", COMPARE_RENDERERS[fmt]))
         if has_paired(table):
-            path = out_dir / f"{table.grid.name}-vs-{REFERENCE}.{SUFFIX[fmt]}"
-            write_text(path, PAIRED_RENDERERS[fmt](table))
-            written.append(path)
+            texts.append((out_dir / f"{table.grid.name}-vs-{REFERENCE}.{SUFFIX[fmt]}", PAIRED_RENDERERS[fmt]))
+    pngs = [out_dir / f"{table.grid.name}{tail}.png" for tail in ("", "_loss", "_bars")] if figure else []
+    for path in [p for p, _ in texts] + pngs:
+        if path.is_dir():
+            raise UserError(f"{str(path)!r}, where a table file goes, is a folder", "move or remove that folder")
+    written = []
+    for path, render in texts:
+        write_text(path, render(table))
+        written.append(path)
     if figure:
         from bench.figures import write_bars, write_learning_curves
 

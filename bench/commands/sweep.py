@@ -98,6 +98,10 @@ def run(args) -> int:
         if not value >= least:  # before a cluster is asked for anything
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more (see `bench sweep --help`)")
     check_flags_apply(args)
+    if args.slurm_folder:  # job scripts and logs: a file there is a submitit traceback after planning
+        from bench.io import check_writable_dir
+
+        check_writable_dir(args.slurm_folder, "--slurm-folder")
     if args.ray_address:
         from bench.sweep import check_ray_address, check_ray_reachable
 
