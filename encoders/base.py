@@ -197,22 +197,49 @@ def resolve_weights_folder(config: EncoderConfig, default_hub_id: str, expected:
         pass
     raise UserError(
         f"no weights for encoder {config.name!r}: {setting!r} is neither a local folder nor in the offline HF cache",
-        f"download {default_hub_id} (files {', '.join(expected)}) and set {config.weights_env_var()}=/path/to/folder "
-        f"or --set encoder.weights=/path/to/folder; or use --profile tiny",
+        pretrain_fix(path) or f"download {default_hub_id} (files {', '.join(expected)}) and set "
+        f"{config.weights_env_var()}=/path/to/folder or --set encoder.weights=/path/to/folder; or use --profile tiny",
     )
 
 
+def pretrain_fix(path: Path) -> str | None:
+    """The fix for missing weights that ``bench pretrain`` makes (a folder named after a recipe), else None."""
+    from bench.provenance import REPO_ROOT
+    from bench.registry import RECIPES
+
+    for folder in (path, path.parent):
+        if folder.name in RECIPES.names():
+            shipped = folder.resolve().parent == (REPO_ROOT / "weights").resolve()
+            if shipped:
+                return (f"make them with `bench pretrain {folder.name}` (or restore the shipped ones: "
+                        f"git checkout -- weights/{folder.name})")
+            return f"make them with `bench pretrain {folder.name} --out {folder.parent}`"
+    return None
+
+
 def resolve_weights_file(config: EncoderConfig, default_name: str) -> Path:
+    """The checkpoint file set for ``config`` (or the one ``.pth``/``.pt`` file in the folder set); else a
+    UserError naming what was found."""
+    from encoders._common import verify_card
+
     setting = config.weights_setting()
     path = Path(setting).expanduser() if setting else None
+    if path is not None and path.is_dir():  # a folder, as `bench pretrain NAME --out DIR` writes: its one checkpoint
+        found = sorted(p for p in path.iterdir() if p.suffix in (".pth", ".pt") and p.is_file())
+        if len(found) == 1:
+            verify_card(found[0])
+            return found[0]
+        names = ", ".join(p.name for p in found)
+        raise UserError(f"weights folder {str(path)!r} for encoder {config.name!r} holds "
+                        + (f"several checkpoints ({names})" if found else "no .pth or .pt checkpoint"),
+                        f"set the checkpoint file itself, e.g. {str(path / (found[0].name if found else default_name))}")
     if path is not None and path.is_file():
-        from encoders._common import verify_card
-
         verify_card(path)
         return path
     where = f"{str(path)!r} does not exist" if path else "no checkpoint file is set"
     raise UserError(
         f"no weights for encoder {config.name!r}: {where}",
+        (path is not None and pretrain_fix(path)) or
         f"download {default_name} and set {config.weights_env_var()}=/path/to/{default_name} "
         f"or --set encoder.weights=/path/to/{default_name}; or use --profile tiny",
     )
