@@ -4,7 +4,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 BENCH := $(VENV)/bin/bench
-# small: the committed CPU tables (models pretrained here); tiny: the 8-minute pipeline check; paper: the protocol.
+# small: the committed CPU tables (models pretrained here); tiny: the 13-minute pipeline check (240 runs on 2 cores); paper: the protocol.
 PROFILE ?= small
 JOBS ?= $(shell nproc)
 export MUJOCO_GL ?= egl

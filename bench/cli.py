@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
         args, extra = build_parser().parse_known_args(argv)
         if extra:  # named with the command's own help (argparse would point at `bench --help`)
             raise UserError(f"unrecognized arguments: {' '.join(extra)}", f"see `bench {args.command} --help`")
+        if args.global_quiet and hasattr(args, "quiet"):  # `bench --quiet table` is `bench table --quiet`
+            args.quiet = True
         from bench.environment import check_environment
         from bench.progress import quiet_while
 

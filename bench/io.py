@@ -38,9 +38,17 @@ def warn(message: str) -> None:
     print(f"bench: warning: {message}", file=sys.stderr, flush=True)
 
 
+#: Loaders' own advice on a file holding pickled objects is to load it unsafely: never passed on to the user.
+UNSAFE_ADVICE = ("Weights only load failed", "If you trust the file", "allow_pickle")
+
+
 def first_line(e: BaseException, width: int = 160) -> str:
-    """An exception's first line for a one-line message, marked where it is cut."""
-    lines = str(e).strip().splitlines()
+    """An exception's first line for a one-line message, marked where it is cut (a loader's advice to unpickle
+    the file is replaced by what it means: the file holds pickled objects, which are never loaded)."""
+    text = str(e).strip()
+    if any(a in text for a in UNSAFE_ADVICE):
+        return "it holds pickled objects, which orca-bench never unpickles"
+    lines = text.splitlines()
     line = lines[0] if lines else ""
     return line if len(line) <= width else line[:width].rstrip() + "..."
 

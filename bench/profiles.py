@@ -186,7 +186,7 @@ PROFILES: dict[str, Profile] = {
 FIELD_MINIMUMS: dict[str, tuple[float, str]] = {
     "image_size": (8, "frames of at least 8 px (the SD VAE downsamples 8x)"),
     "epochs": (1, "at least one epoch"),
-    "eval_every": (1, "evaluate every 1 or more epochs"),
+    "eval_every": (1, "1 or more (epochs between evaluations)"),
     "eval_seed": (0, "a non-negative seed"),
     "history": (1, "at least the current frame"),
     "batch_size": (2, "at least 2 (the policy's BatchNorm needs two samples)"),
@@ -256,7 +256,8 @@ def check_profile(p: Profile, suites=None) -> Profile:
         if value is None:
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
-            raise bad(key, value, rule)
+            raise bad(key, value, rule if isinstance(value, int) and not isinstance(value, bool)
+                      else f"a whole number: {rule}")
     check_seed(p.eval_seed, "profile.eval_seed")  # episode i starts from eval_seed + i, a simulator seed < 2**32
     if p.upstream_batch_size == 1:
         raise bad("upstream_batch_size", 1, FIELD_MINIMUMS["upstream_batch_size"][1])
@@ -287,7 +288,8 @@ def check_profile(p: Profile, suites=None) -> Profile:
                 raise UserError(f"unknown suite {suite!r} in profile.{key} (profile {p.name!r})",
                                 f"use suites among: {', '.join(known)}")
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise bad(f"{key}[{suite!r}]", value, f"{rule} for {suite}")
+                whole = "" if isinstance(value, int) and not isinstance(value, bool) else "a whole number: "
+                raise bad(f"{key}[{suite!r}]", value, f"{whole}{rule} for {suite}")
     return p
 
 

@@ -78,6 +78,11 @@ class Registry(Generic[T]):
         self._discover()
         return sorted(n for n in self._entries if n not in self._unlisted)
 
+    def unlisted(self) -> list[str]:
+        """The entries found by name but left out of ``names()`` (multi-task runs), for listings that show all."""
+        self._discover()
+        return sorted(self._unlisted)
+
     def __contains__(self, name: str) -> bool:
         self._discover()
         return name in self._entries

@@ -54,9 +54,18 @@ def difference(recorded: dict[str, Any], rerun: dict[str, Any]) -> str:
     if a == b:
         return ""
     for ea, eb in zip(a["evaluations"], b["evaluations"]):
-        if ea != eb:
-            return (f"evaluation at epoch {ea['epoch']}: mean {ea['mean']:.4g} recorded, {eb['mean']:.4g} now"
-                    + ("" if ea["mean"] != eb["mean"] else " (episodes or training loss differ)"))
+        if ea == eb:
+            continue
+        where = f"evaluation at epoch {ea['epoch']}"
+        if ea["mean"] != eb["mean"]:
+            return f"{where}: mean {ea['mean']:.4g} recorded, {eb['mean']:.4g} now"
+        if ea["train_loss"] != eb["train_loss"]:  # the same mean: say what does differ, to the digit
+            return f"{where}: the same mean, training loss {ea['train_loss']!r} recorded, {eb['train_loss']!r} now"
+        for (seed, metric, ret), (seed_b, metric_b, ret_b) in zip(ea["episodes"], eb["episodes"]):
+            if (seed, metric, ret) != (seed_b, metric_b, ret_b):
+                return (f"{where}: the same mean, episode from seed {seed}: metric {metric!r} / return {ret!r} "
+                        f"recorded, {metric_b!r} / {ret_b!r} now (seed {seed_b})")
+        return f"{where}: the same mean, {len(ea['episodes'])} episodes recorded, {len(eb['episodes'])} now"
     if len(a["evaluations"]) != len(b["evaluations"]):
         return f"{len(a['evaluations'])} evaluations recorded, {len(b['evaluations'])} now"
     return "the training losses differ"

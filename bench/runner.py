@@ -13,6 +13,7 @@ videos, tracking and the resume point after each epoch); ``Checkpointer`` reads 
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -243,6 +244,9 @@ def train_and_record(cfg: RunConfig, key: RunKey, record: dict[str, Any], stage:
     resume = checkpointer.resume(agent, optimizer)
     if resume.epoch:
         record["resumed_from_epoch"] = resume.epoch
+        if progress:
+            print(f"resuming {cfg.task.name}/{cfg.method.name}/seed{cfg.seed} at epoch {resume.epoch}/"
+                  f"{cfg.profile.epochs} ({len(resume.evaluations)} evaluations kept)", file=sys.stderr, flush=True)
     tracker = Tracker(cfg.logging, key.name, Path(key.results_dir), cfg.to_dict())
     if tracker.where:
         record["logging"] = tracker.where

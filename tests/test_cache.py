@@ -234,3 +234,23 @@ def test_condition_features_are_keyed_on_the_frames_and_the_condition_alone():
 
     assert key("orca") == key("orca-t100") == key("orca-down1")
     assert key("orca-siglip") != key("orca")
+
+
+class Marker:  # an importable class, so it pickles: what a file of pickled objects holds
+    pass
+
+
+def test_an_entry_holding_pickled_objects_is_recomputed_without_advice_to_unpickle_it(tmp_path, capsys):
+    """numpy's and torch's errors on a file of pickled objects advise loading it unsafely; the heal message says
+    what the file is instead, and the file is never unpickled."""
+    cache = DiskCache("t", root=tmp_path)
+    cache.path({"k": 1}, ".npy").parent.mkdir(parents=True)
+    np.save(cache.path({"k": 1}, ".npy"), np.array([Marker()], dtype=object), allow_pickle=True)
+    torch.save({"x": Marker()}, cache.path({"k": 2}, ".pt"))
+    cache.path({"k": 3}, ".npy").write_bytes(__import__("pickle").dumps(np.zeros(3)))  # a raw pickle, named .npy
+    assert np.array_equal(cache.get_or_compute_array({"k": 1}, lambda: np.ones(2)), np.ones(2))
+    assert torch.equal(cache.get_or_compute_tensor({"k": 2}, lambda: torch.ones(2)), torch.ones(2))
+    assert np.array_equal(cache.get_or_compute_array({"k": 3}, lambda: np.ones(2)), np.ones(2))
+    err = capsys.readouterr().err
+    assert err.count("it holds pickled objects, which orca-bench never unpickles") == 3, err
+    assert "trust" not in err and "weights_only" not in err and "allow_pickle" not in err

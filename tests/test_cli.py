@@ -36,6 +36,25 @@ def bench(*args, cwd=None):
      "no probed row reads encoder 'clip'"),
     (["probe", "--rows", "siglip", "--weights", "siglip=/nonexistent/siglip-small", "--out", "/tmp/p"],
      "check the path given to --weights siglip="),
+    # a sweep nothing of which can start gives the run's own fix, not a generic one
+    (["sweep", "table1", "--tasks", "hammer", "--methods", "scr", "--seeds", "0", "--dry-run", "--set",
+      "profile.epoch=1"], "(1 run): unknown setting 'profile.epoch'\n  fix: did you mean epochs"),
+    (["report", "--out", ""], "--out is empty"),  # each of these four was taken as its default
+    (["eval", "--run", "", "--episodes", "1"], "--run is empty"),
+    (["eval", "--run", "results/runs/x.json", "--results-dir", ""], "--results-dir is empty"),
+    (["perf", "--encoders", ""], "--encoders names no encoder"),
+    (["run", "--task", "hammer", "--method", "scr", "--set", "profile.eval_every=0"],
+     "give 1 or more (epochs between evaluations)"),
+    (["run", "--task", "hammer", "--method", "scr", "--device", "cpu", "--set", "profile.device=cuda"],
+     "--device cpu and profile.device=cuda (--set / --config) disagree"),
+    (["run", "--task", "hammer", "--method", "scr", "--demos", "generated", "--set", "profile.demo_source=imported"],
+     "--demos generated and profile.demo_source=imported"),
+    (["demos", "--task", "hammer", "--episodes", "2"], "--episodes applies to --verify"),  # was: generation ran
+    (["demos", "--verify", "--force"], "--force does not apply to --verify"),
+    (["demos", "--verify", "--count", "3"], "--count does not apply to --verify"),
+    (["run", "--task", "hammer", "--task", "hammer", "--method", "scr"], "--task hammer is named twice"),
+    (["demos", "--task", ""], "empty --task"),  # was: every task's demos, hours of planning
+    (["demos", "--task", ","], "empty --task"),
     (["pretrain", "--list", "nosuch"], "--list takes no names"),
     (["pretrain", "--list", "--steps", "5"], "--list takes no --steps"),
     (["pretrain", "clip-small", "--out", ""], "--out is empty"),
@@ -68,6 +87,8 @@ def test_list_shows_every_registry():
     assert out.returncode == 0
     for word in ("tasks:", "drawer-open", "methods:", "state-oracle", "scr", "profiles:", "paper"):
         assert word in out.stdout
+    # the multi-task run `bench run --task` takes is listed too, with its tasks
+    assert "libero-long-multitask    libero     multi-task run over libero-kitchen-3" in out.stdout
 
 
 def test_run_writes_a_record(tmp_path):
@@ -141,3 +162,14 @@ def test_probe_caption_names_the_command_that_regenerates_it(argv):
     command = shlex.split(regenerate_command(args))
     assert command[0] == "bench" and parser.parse_args(command[1:]) == args
     assert regenerate_command(parser.parse_args(["probe"])) == "bench probe"
+
+
+def test_quiet_before_the_command_is_the_commands_own_quiet(tmp_path):
+    """`bench --quiet table ...` prints what `bench table ... --quiet` does (only the files written)."""
+    from bench.provenance import REPO_ROOT
+
+    (tmp_path / "runs").symlink_to(REPO_ROOT / "results" / "runs")
+    table = ["table", "table1", "--profile", "small", "--format", "csv", "--results-dir", str(tmp_path)]
+    before, after = bench("--quiet", *table), bench(*table, "--quiet")
+    assert before.returncode == after.returncode == 0, before.stderr
+    assert before.stdout == after.stdout and before.stdout.startswith("wrote ")

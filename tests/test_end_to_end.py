@@ -54,7 +54,7 @@ def test_rerun_skips_and_same_seed_reproduces(oracle_record, tmp_path):
     assert strip_volatile(fresh) == strip_volatile(rec)
 
 
-def test_killed_run_resumes_where_it_stopped(oracle_record, tmp_path, monkeypatch):
+def test_killed_run_resumes_where_it_stopped(oracle_record, tmp_path, monkeypatch, capsys):
     _, uninterrupted = oracle_record
     real = bench.train.train_epoch
 
@@ -68,8 +68,10 @@ def test_killed_run_resumes_where_it_stopped(oracle_record, tmp_path, monkeypatc
         run_one("drawer-open", "state-oracle", 0, "tiny", SMALL, tmp_path)
     assert not list(tmp_path.glob("runs/**/*.json")), "a killed run leaves no record"
     monkeypatch.setattr(bench.train, "train_epoch", real)
-    resumed = run_one("drawer-open", "state-oracle", 0, "tiny", SMALL, tmp_path)
+    capsys.readouterr()
+    resumed = run_one("drawer-open", "state-oracle", 0, "tiny", SMALL, tmp_path, progress=True)
     assert resumed["resumed_from_epoch"] == 2
+    assert "resuming drawer-open/state-oracle/seed0 at epoch 2/" in capsys.readouterr().err  # said, not only recorded
     assert resumed["evaluations"] == uninterrupted["evaluations"]
     assert resumed["train"]["loss"] == uninterrupted["train"]["loss"]
 

@@ -510,3 +510,27 @@ def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, mon
     caption = (tmp_path / "changed" / "probe.md").read_text().splitlines()[0]
     assert caption.endswith(f"Regenerate: `bench probe --task reacher-easy --rows siglip --seeds 0 --out "
                             f"{tmp_path / 'changed'} --weights siglip={changed}`.")
+
+
+def test_a_checkpoint_folder_resolves_to_its_one_checkpoint_and_missing_weights_name_the_recipe(tmp_path):
+    """VC-1's weights are a file: `--weights vc1=DIR` from `bench pretrain vc1-small --out` finds the one
+    checkpoint in DIR; a folder with none or several, and weights this project makes but lacks, name the fix."""
+    from bench.errors import UserError
+    from bench.registry import ENCODERS
+
+    vc1 = ENCODERS.get("vc1")
+    folder = tmp_path / "vc1-small"
+    folder.mkdir()
+    with pytest.raises(UserError, match="holds no .pth or .pt checkpoint"):
+        dataclasses.replace(vc1, weights=str(folder)).locate()
+    (folder / "vc1_small.pth").write_bytes(b"")
+    assert dataclasses.replace(vc1, weights=str(folder)).locate() == folder / "vc1_small.pth"
+    (folder / "other.pt").write_bytes(b"")
+    with pytest.raises(UserError, match="several checkpoints"):
+        dataclasses.replace(vc1, weights=str(folder)).locate()
+    with pytest.raises(UserError) as e:
+        dataclasses.replace(vc1, weights=str(tmp_path / "gone" / "vc1-small" / "vc1_small.pth")).locate()
+    assert f"bench pretrain vc1-small --out {tmp_path / 'gone'}" in e.value.fix
+    with pytest.raises(UserError) as e:
+        dataclasses.replace(vc1, weights=str(REPO_ROOT / "weights" / "vc1-small" / "missing.pth")).locate()
+    assert "bench pretrain vc1-small" in e.value.fix and "git checkout -- weights/vc1-small" in e.value.fix

@@ -287,6 +287,8 @@ def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys, monkey
         (["figure", "fig3a", "--out", str(tmp_path / "f.csv")], "does not end in .png"),
         (["report", "--out", str(tmp_path / "r.txt")], "does not end in .html"),
         (["attention", "--task", "relocate", "--method", "scr", "--resolution", "0"], "bad --resolution 0"),
+        (["sweep", "table1", "--launcher", "slurm", "--submitit-cluster", "local", "--slurm-folder",
+          str(blocker / "slurm"), "--dry-run"], "--slurm-folder"),
     ]
     for argv, expect in cases:
         rc = main(argv)
@@ -516,3 +518,73 @@ def test_a_diverged_training_is_a_failed_record_not_an_ok_one(tmp_path, capsys):
     rec = read_record(path)
     assert rec["status"] == "failed" and rec["error"]["type"] == "FloatingPointError"
     assert "the training loss is nan at epoch 1" in rec["error"]["message"]
+
+
+def test_table_refuses_a_blocked_output_before_writing_any_file(tmp_path, capsys):
+    """A file where the tables folder goes, or a folder where one of a table's files goes: one error, exit 2,
+    and no table half rendered (table1.md written, table1-vs-scr.md not)."""
+    from bench.cli import main
+
+    res = tmp_path / "results"
+    res.mkdir()
+    from bench.provenance import REPO_ROOT
+
+    (res / "runs").symlink_to(REPO_ROOT / "results" / "runs")
+    argv = ["table", "table1", "--profile", "small", "--results-dir", str(res), "--quiet"]
+    (res / "tables").write_text("")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is a file" in err and "Traceback" not in err
+    (res / "tables").unlink()
+    (res / "tables" / "small" / "table1-vs-scr.md").mkdir(parents=True)
+    assert main(argv) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert [p.name for p in (res / "tables" / "small").iterdir()] == ["table1-vs-scr.md"]
+    (res / "tables" / "small" / "table1-vs-scr.md").rmdir()
+    assert main(argv) == 0  # unblocked, the same command renders
+    assert (res / "tables" / "small" / "table1-vs-scr.md").is_file()
+
+
+def test_a_demos_worker_ends_when_the_command_is_killed(tmp_path):
+    """`bench demos --workers N` stopped by SIGTERM (timeout, a scheduler) leaves no planner running: its pool's
+    initializer asks the kernel to end each worker with its parent."""
+    import textwrap
+
+    from bench.provenance import REPO_ROOT
+
+    pid_file = tmp_path / "pid"
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent(f"""
+        import multiprocessing as mp, os, signal, sys, time
+        sys.path.insert(0, {str(REPO_ROOT)!r})
+        from bench.commands.demos import _worker_init
+
+        def child(path):
+            _worker_init()
+            with open(path + ".tmp", "w") as f:
+                f.write(str(os.getpid()))
+            os.rename(path + ".tmp", path)
+            time.sleep(60)
+
+        if __name__ == "__main__":
+            mp.get_context("spawn").Process(target=child, args=({str(pid_file)!r},)).start()
+            while not os.path.exists({str(pid_file)!r}):
+                time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGTERM)
+    """))
+    proc = subprocess.run([sys.executable, str(script)], timeout=120)
+    assert proc.returncode == -signal.SIGTERM
+    pid = int(pid_file.read_text())
+
+    def alive() -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"  # a zombie has ended
+        except FileNotFoundError:
+            return False
+
+    deadline = time.time() + 20
+    while alive() and time.time() < deadline:
+        time.sleep(0.1)
+    if alive():
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail("the demos worker outlived its killed parent")

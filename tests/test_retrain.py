@@ -53,7 +53,14 @@ def test_difference_names_what_a_rerun_changed():
     assert difference(rec, json.loads(RECORD.read_text())) == ""
     other = json.loads(RECORD.read_text())
     other["evaluations"][-1]["episodes"][0]["return"] += 1e-9  # the same mean, another episode return
-    assert "episodes or training loss differ" in difference(rec, other)
+    ep = rec["evaluations"][-1]["episodes"][0]
+    said = difference(rec, other)
+    assert said.startswith(f"evaluation at epoch {rec['evaluations'][-1]['epoch']}: the same mean, episode from seed "
+                           f"{ep['seed']}: metric {ep['metric']!r} / return {ep['return']!r} recorded")
+    assert repr(ep["return"] + 1e-9) in said  # what differs is shown, to the digit
+    other = json.loads(RECORD.read_text())
+    other["evaluations"][-1]["train_loss"] += 1e-9
+    assert "the same mean, training loss" in difference(rec, other)
     other = json.loads(RECORD.read_text())
     other["train"]["loss"][0] += 1e-9
     assert difference(rec, other) == "the training losses differ"

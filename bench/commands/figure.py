@@ -12,7 +12,7 @@ def add_parser(sub):
                        description="Example: bench figure fig3a --profile tiny.  Attention-map figures: "
                                    "`bench attention` (--scores pre-softmax for Fig. A).")
     p.add_argument("name", nargs="?", help=f"figure: {', '.join(FIGURES)}")
-    p.add_argument("--profile", default="tiny", help="profile label of the records (tiny, paper, tiny-<hash>)")
+    p.add_argument("--profile", default="tiny", help="profile label of the records (tiny, small, paper, tiny-<hash>)")
     p.add_argument("--results-dir", default="results")
     p.add_argument("--tasks", help="comma-separated tasks (default: Table 1 and Table 2's tasks with records)")
     p.add_argument("--out", help="PNG path (default <results>/figures/<profile>/<name>.png)")

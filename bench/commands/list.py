@@ -17,8 +17,10 @@ def _rows(kind: str) -> list[str]:
     from bench.registry import CONDITIONS, ENCODERS, METHODS, TASKS
 
     if kind == "tasks":
-        return [f"{t.name:24s} {t.suite:10s} horizon {t.horizon:<5d} camera {t.camera!s:12s} {t.metric_name()}"
+        rows = [f"{t.name:24s} {t.suite:10s} horizon {t.horizon:<5d} camera {t.camera!s:12s} {t.metric_name()}"
                 for t in TASKS]
+        multi = [TASKS.get(n) for n in TASKS.unlisted()]  # runs over listed tasks, no simulator of their own
+        return rows + [f"{t.name:24s} {t.suite:10s} multi-task run over {', '.join(t.members)}" for t in multi]
     if kind == "encoders":
         return [f"{e.name:16s} {type(e).backbone:12s} {'context' if type(e).takes_context else ''}" for e in ENCODERS]
     if kind == "conditions":

@@ -66,6 +66,9 @@ def run(args) -> int:
     if args.device == "cpu" and args.dtype != "float32":
         raise UserError(f"{args.dtype} weights on the CPU are not a meaningful latency",
                         "use --dtype float32 on the CPU; --precision bf16 for bf16 autocast")
+    if args.encoders is not None and not args.encoders.replace(",", "").strip():  # "" is not "every encoder"
+        raise UserError("--encoders names no encoder", "give a comma list, e.g. --encoders vc1,clip, or leave "
+                        "--encoders out for the default set")
     encoders = tuple(e.strip() for e in args.encoders.split(",") if e.strip()) if args.encoders else DEFAULT_ENCODERS
     check_encoders(encoders)
     if args.json:

@@ -6,7 +6,7 @@ import sys
 from bench.errors import UserError
 
 #: ``--profile``'s help, shared by every command that takes one.
-PROFILE_HELP = ("tiny (default: random small models, the 8-minute pipeline check), small (models pretrained "
+PROFILE_HELP = ("tiny (default: random small models, the 13-minute pipeline check), small (models pretrained "
                 "here, the CPU tables) or paper (the paper's protocol); `bench list profiles`")
 
 
@@ -14,7 +14,7 @@ def add_parser(sub):
     p = sub.add_parser("run", help="run tasks x seeds for one method; one record per run",
                        description="Examples: bench run --suite metaworld --method scr --seeds 0,1,2; "
                                    "bench run --suite dmc --cond coop; bench run --task hammer --method state-oracle")
-    p.add_argument("--suite", help="every task of a suite: dmc, metaworld, adroit")
+    p.add_argument("--suite", help="every task of a suite: dmc, metaworld, adroit, libero")
     p.add_argument("--task", action="append", help="a task (repeatable; default: all tasks of --suite)")
     p.add_argument("--method", help="a registered method (bench list methods)")
     p.add_argument("--cond", "--condition", dest="cond", help="a condition; with --encoder (default sd15) picks the method")
@@ -66,13 +66,16 @@ def resolve_tasks(suite: str | None, tasks: list[str] | None) -> list[str]:
     if tasks:
         for t in tasks:
             TASKS.get(t)
+        twice = sorted({t for t in tasks if tasks.count(t) > 1})
+        if twice:  # it would run twice, the second finding the first's record: as repeated seeds are refused
+            raise UserError(f"--task {twice[0]} is named twice", "name each task once")
         if suite:
             wrong = [t for t in tasks if TASKS.get(t).suite != suite]
             if wrong:
                 raise UserError(f"task(s) {', '.join(wrong)} are not in suite {suite!r}", "drop --suite or the task")
         return list(tasks)
     if not suite:
-        raise UserError("no tasks given", "pass --suite dmc|metaworld|adroit or --task NAME")
+        raise UserError("no tasks given", "pass --suite dmc|metaworld|adroit|libero or --task NAME")
     suites = sorted({t.suite for t in TASKS})
     if suite not in suites:
         raise unknown_name("suite", suite, suites)
@@ -101,10 +104,14 @@ def collect_overrides(args) -> dict:
 
     overrides = load_config_file(args.config) if args.config else {}
     overrides.update(parse_assignments(args.set))
-    if getattr(args, "demos", None):
-        overrides["profile.demo_source"] = args.demos
-    if getattr(args, "device", None):
-        overrides["profile.device"] = args.device
+    for flag, key in (("demos", "profile.demo_source"), ("device", "profile.device")):
+        value = getattr(args, flag, None)
+        if not value:
+            continue
+        if key in overrides and str(overrides[key]) != value:  # neither silently wins
+            raise UserError(f"--{flag} {value} and {key}={overrides[key]} (--set / --config) disagree",
+                            f"give one of them: --{flag} is {key}")
+        overrides[key] = value
     return overrides
 
 

@@ -40,5 +40,7 @@ def run(args) -> int:
             if r.get("fix"):
                 print(f"{'':{width}s}           fix: {r['fix']}")
     missing = sum(not r["found"] for r in rows)
-    print(f"{len(rows) - missing}/{len(rows)} encoders have their weights (the tiny profile needs none)")
+    print(f"{len(rows) - missing}/{len(rows)} encoders have their real weights (what the paper profile loads; the "
+          "small profile loads the backbones pretrained here, in weights/: `bench pretrain --list`; the tiny profile "
+          "needs none)")
     return 0
