@@ -12,6 +12,9 @@ from typing import Any, Mapping
 
 from bench.errors import UserError, close_matches
 
+EXAMPLE_OBJECT = ('write it as a JSON object: {"dmc": 5, ...} for a per-suite setting, {"weights": "PATH"} for an '
+                  "encoder's settings")
+
 
 def _coerce(value: Any, hint: Any, key: str) -> Any:
     origin = typing.get_origin(hint)
@@ -29,7 +32,13 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         origin = hint
     if origin in (tuple, list):
         items = value
-        if isinstance(value, str):
+        if isinstance(value, str) and value.strip().startswith("["):  # JSON's list syntax, as a config file's
+            try:
+                items = json.loads(value)
+            except json.JSONDecodeError as e:
+                raise UserError(f"bad value {value!r} for {key}: not a JSON list",
+                                "write it comma-separated (e.g. 0,1,2) or as a JSON list ([0, 1, 2])") from e
+        elif isinstance(value, str):
             items = [v for v in value.split(",") if v.strip() != ""]
         elif not isinstance(value, (list, tuple)):  # a config file's scalar: one item
             items = [value]
@@ -40,9 +49,9 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
             try:
                 value = json.loads(value)
             except json.JSONDecodeError as e:
-                raise UserError(f"bad value {value!r} for {key}: not a JSON object", 'write it as {"dmc": 5}') from e
+                raise UserError(f"bad value {value!r} for {key}: not a JSON object", EXAMPLE_OBJECT) from e
         if not isinstance(value, Mapping):
-            raise UserError(f"bad value {value!r} for {key}: not a mapping", 'write it as a JSON object, e.g. {"dmc": 5}')
+            raise UserError(f"bad value {value!r} for {key}: not a mapping", EXAMPLE_OBJECT)
         return dict(value)
     try:
         if hint is bool:

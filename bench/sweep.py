@@ -369,6 +369,11 @@ def run_local(runs: Sequence[RunSpec], run_fn: RunFn | None, jobs: int,
     return outcomes
 
 
+def slurm_missing(options: SlurmOptions) -> bool:
+    """The Slurm launcher would need sbatch, and this machine has none."""
+    return options.cluster in (None, "slurm") and shutil.which("sbatch") is None
+
+
 def run_slurm(runs: Sequence[RunSpec], run_fn: RunFn | None, options: SlurmOptions,
               log: Callable[[str], None] = print) -> list[Outcome]:
     """One submitit job per run (a Slurm job array)."""
@@ -376,7 +381,7 @@ def run_slurm(runs: Sequence[RunSpec], run_fn: RunFn | None, options: SlurmOptio
 
     if not runs:
         return []
-    if options.cluster in (None, "slurm") and shutil.which("sbatch") is None:
+    if slurm_missing(options):
         # submitit would quietly fall back to running every job at once on this machine.
         raise UserError("the slurm launcher needs Slurm, and sbatch is not on this machine's PATH",
                         "run on a Slurm login node, use --launcher local, or --submitit-cluster local to try it here")
@@ -497,6 +502,9 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
             from bench.estimate import estimate
 
             log(estimate(p.runs).line(jobs or available_cores()))
+        if p.runs and launcher == "slurm" and slurm_missing(slurm):  # a plan may be made anywhere
+            log("note: sbatch is not on this machine's PATH: the real sweep needs a Slurm login node "
+                "(or --submitit-cluster local to try it here)")
         return Summary(names, launcher, profile, seeds, tuple(skipped), p.unavailable, time.time() - t0,
                        p.invalid, would_run=p.runs, dry_run=True, labels=labels)
     configs = [spec.config() for spec in p.runs]

@@ -53,6 +53,8 @@ def bench(*args, cwd=None):
     (["demos", "--verify", "--force"], "--force does not apply to --verify"),
     (["demos", "--verify", "--count", "3"], "--count does not apply to --verify"),
     (["run", "--task", "hammer", "--task", "hammer", "--method", "scr"], "--task hammer is named twice"),
+    (["attention", "--run", "results/runs/tiny/metaworld/hammer/scr/seed0.json", "--profile", "tinny"],
+     "--profile with --run"),  # was: ignored, misspelled or not
     (["demos", "--task", ""], "empty --task"),  # was: every task's demos, hours of planning
     (["demos", "--task", ","], "empty --task"),
     (["pretrain", "--list", "nosuch"], "--list takes no names"),

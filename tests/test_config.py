@@ -218,3 +218,12 @@ def test_an_encoder_of_ones_own_on_a_registered_class_reads_its_ancestors_small_
     assert profile_encoder("state", small).name == "state"  # no ancestor with settings: its own defaults
     monkeypatch.setitem(ENCODERS._entries, "sd15-mine", SD15Config(name="sd15-mine"))  # same class, new name
     assert profile_encoder("sd15-mine", small).weights == "weights/sd15-small"
+
+
+def test_a_list_setting_takes_json_list_syntax_too():
+    """`--set profile.seeds=[0,1]` (a config file's syntax) is `--set profile.seeds=0,1` (was: "bad value '[0'")."""
+    as_json = resolve_run("hammer", "scr", 0, "tiny", parse_assignments(["profile.seeds=[0, 1]"])).profile.seeds
+    assert as_json == resolve_run("hammer", "scr", 0, "tiny", parse_assignments(["profile.seeds=0,1"])).profile.seeds
+    assert as_json == (0, 1)
+    with pytest.raises(UserError, match="not a JSON list"):
+        resolve_run("hammer", "scr", 0, "tiny", parse_assignments(["profile.seeds=[0,1"]))

@@ -205,6 +205,15 @@ def test_slurm_launcher_refuses_without_slurm(tmp_path, env):
     with pytest.raises(UserError, match="sbatch is not on this machine"):
         sw.sweep([GRID], "slurm", seeds=(0,), results_dir=tmp_path, run_fn=fake_run, log=lambda _: None)
     assert not list(tmp_path.rglob("*.json"))
+    lines = []  # a dry run plans anywhere, and says what the real sweep will need
+    sw.sweep([GRID], "slurm", seeds=(0,), results_dir=tmp_path, run_fn=fake_run, log=lines.append, dry_run=True,
+             tasks=["hammer"], methods=["scr"])
+    assert any(line.startswith("would run hammer/scr/seed0") for line in lines)
+    assert lines[-1].startswith("note: sbatch is not on this machine's PATH")
+    lines.clear()
+    sw.sweep([GRID], "slurm", seeds=(0,), results_dir=tmp_path, run_fn=fake_run, log=lines.append, dry_run=True,
+             tasks=["hammer"], methods=["scr"], slurm=sw.SlurmOptions(cluster="local"))
+    assert not any("sbatch" in line for line in lines)
 
 
 @pytest.mark.slow

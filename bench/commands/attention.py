@@ -19,7 +19,7 @@ def add_parser(sub):
     p.add_argument("--run", help="a run's checkpoint (results/checkpoints/...pt) or its record JSON; "
                                  "without it the condition is freshly built (untrained if learnable)")
     p.add_argument("--seed", type=int, default=None, help="the run seed (default 0; taken from the run with --run)")
-    p.add_argument("--profile", default="tiny", help=PROFILE_HELP + "; ignored with --run")
+    p.add_argument("--profile", default=None, help=PROFILE_HELP + "; not with --run (the run names its own)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a setting")
     p.add_argument("--episode", type=int, default=0, help="which demo episode (default 0)")
     p.add_argument("--columns", type=int, default=6, help="frames shown, evenly spaced over the episode")
@@ -55,6 +55,8 @@ def run(args) -> int:
         raise UserError(f"bad --columns {args.columns}", "show at least one frame")
     if args.run and args.seed is not None:
         raise UserError("--seed with --run", "drop --seed: a run's checkpoint holds its own seed")
+    if args.run and args.profile is not None:  # it would be ignored, a misspelled one too
+        raise UserError("--profile with --run", "drop --profile: a run's checkpoint holds its own profile")
     if args.resolution is not None and args.resolution < 1:
         raise UserError(f"bad --resolution {args.resolution}", "give a map side of 1 or more, e.g. 8 (or leave it out)")
     from bench.io import check_writable_dir, check_writable_file
@@ -66,7 +68,7 @@ def run(args) -> int:
 
         check_writable_dir(DEFAULT_FOLDER, "the default --out's folder")
     path, notes = run_figure(
-        args.task, args.method, seed=args.seed or 0, profile=args.profile, overrides=parse_assignments(args.set),
+        args.task, args.method, seed=args.seed or 0, profile=args.profile or "tiny", overrides=parse_assignments(args.set),
         run=args.run, columns=args.columns, episode=args.episode,
         visual_tokens=_ints(args.visual_tokens, "--visual-tokens"),
         words=[w.strip() for w in args.words.split(",") if w.strip()] if args.words else None,
