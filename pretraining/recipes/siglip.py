@@ -53,7 +53,9 @@ last block's patch outputs outside it; CLIP small gains over its twins): a learn
 embeddings by a forward hook, its post-normed output through a linear map as the image embedding, SigLIP 2's
 dense losses on the patch tokens as shipped (sigmoid 4.03 at step 500, 494 s): 0.351 read as shipped, without
 the token (SiglipVisionModel has none), and 0.364 with it prepended at probing, vs the twin's 0.389 (seed 0),
-5/12 both.
+5/12 both.  A control, not a recipe: CLIP's InfoNCE (same-text pairs all positives, CLIP's temperature) in place of
+the sigmoid loss on this tower, the dense losses as shipped, probes 0.373 (6/12) vs the twin's 0.389: the loss is
+not what loses the state here, where the same InfoNCE on open_clip's ViT (clip-small) gains.
 """
 from __future__ import annotations
 
