@@ -174,6 +174,22 @@ def test_weights_command_lists_every_encoder(capsys):
         assert re.search(rf"^{re.escape(name)}\s", out, re.M), name
 
 
+def test_weights_command_checks_the_weights_a_profile_loads(capsys):
+    """`bench weights --profile small`: the backbones shipped in weights/ are found (their cards verified); a
+    profile of random models loads none, said before any check."""
+    from bench.cli import main
+
+    assert main(["weights", "--profile", "small"]) == 0
+    out = capsys.readouterr().out
+    for name, where in (("sd15", "weights/sd15-small"), ("clip", "weights/clip-small/"), ("vc1", "weights/vc1-small/"),
+                        ("dinov2-small", "weights/dinov2-small"), ("siglip", "weights/siglip-small"),
+                        ("theia", "weights/theia-small/")):
+        assert re.search(rf"^{re.escape(name)}\s+found\s+{re.escape(where)}", out, re.M), (name, out)
+    assert "encoders have the weights profile 'small' loads" in out
+    assert main(["weights", "--profile", "tiny"]) == 2
+    assert "loads no weights" in capsys.readouterr().err
+
+
 # -- SD 1.5 -------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def sd():
