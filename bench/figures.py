@@ -196,6 +196,11 @@ def learning_curves_png(grid: Grid, frame: pd.DataFrame, profile: str, kind: str
     return None if out is None else _png(out[0])
 
 
+def learning_curve_paths(grid: Grid, out_dir: str | Path) -> tuple[Path, Path]:
+    """Where ``write_learning_curves`` writes a grid's metric and loss figures in ``out_dir``."""
+    return Path(out_dir) / f"{grid.name}.png", Path(out_dir) / f"{grid.name}_loss.png"
+
+
 def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profile: str = "tiny",
                           frame: pd.DataFrame | None = None, out_dir: str | Path | None = None) -> Path | None:
     """Write ``<grid>.png`` (metric) and ``<grid>_loss.png`` atomically into ``out_dir`` (default
@@ -204,11 +209,11 @@ def write_learning_curves(grid: Grid, results_dir: str | Path = "results", profi
     png = learning_curves_png(grid, frame, profile)
     if png is None:
         return None
-    path = Path(out_dir or output_dir(results_dir, profile)) / f"{grid.name}.png"
+    path, loss_path = learning_curve_paths(grid, out_dir or output_dir(results_dir, profile))
     write_bytes(path, png)
     loss_png = learning_curves_png(grid, frame, profile, kind="loss")
     if loss_png is not None:
-        write_bytes(path.with_name(f"{grid.name}_loss.png"), loss_png)
+        write_bytes(loss_path, loss_png)
     return path
 
 

@@ -159,7 +159,6 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
     want_tasks = set(_pick(tasks, all_tasks, "task"))
     ov = tuple(sorted((overrides or {}).items()))
     runs, skipped, invalid, seen = [], [], [], set()
-    first_error: tuple[str, UserError] | None = None  # (task / method (n runs), its error): the refusal's text
     missing: dict[str, int] = {}  # "method 'x'" / "task 'y'" -> runs it keeps from running
     for grid in grids:
         for task in grid.tasks:
@@ -176,9 +175,7 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
                     try:
                         validate(task, method, seeds[0], profile, overrides or None)
                     except UserError as e:
-                        label = f"{task} / {method} ({len(seeds)} run{'s' if len(seeds) != 1 else ''})"
-                        first_error = first_error or (label, e)
-                        invalid.append(f"{label}: {e.problem}" + (f" -- {e.fix}" if e.fix else ""))
+                        invalid.append((f"{task} / {method} ({len(seeds)} run{'s' if len(seeds) != 1 else ''})", e))
                         continue
                 suite = TASKS.get(task).suite
                 for seed in seeds:
@@ -187,11 +184,12 @@ def plan(tables: Sequence[str | Grid], profile: str = "tiny", seeds: Sequence[in
     if invalid and not runs and not skipped:
         k = len(invalid) - 1
         others = f" (and {k} more task/method pair{'s' if k > 1 else ''})" if k else ""
-        label, e = first_error
+        label, e = invalid[0]
         raise UserError(f"no run of this sweep can start: {label}: {e.problem}{others}",
                         e.fix or "fix the settings, or see `bench list`")
     unavailable = [f"{gap} is not registered ({n} runs)" for gap, n in missing.items()]
-    return Plan(tuple(runs), tuple(skipped), tuple(unavailable), tuple(invalid))
+    refused = [f"{label}: {e.problem}" + (f" -- {e.fix}" if e.fix else "") for label, e in invalid]
+    return Plan(tuple(runs), tuple(skipped), tuple(unavailable), tuple(refused))
 
 
 def startable(task: str, method: str, seed: int, profile: str, overrides: dict | None) -> None:

@@ -50,7 +50,11 @@ def write_outputs(table: Table, formats: Iterable[str], results_dir: str | Path 
             texts.append((out_dir / f"{table.grid.name}-vs-paper.{SUFFIX[fmt]}", COMPARE_RENDERERS[fmt]))
         if has_paired(table):
             texts.append((out_dir / f"{table.grid.name}-vs-{REFERENCE}.{SUFFIX[fmt]}", PAIRED_RENDERERS[fmt]))
-    pngs = [out_dir / f"{table.grid.name}{tail}.png" for tail in ("", "_loss", "_bars")] if figure else []
+    pngs = []
+    if figure:  # matplotlib only when figures are asked for
+        from bench.figures import learning_curve_paths, write_bars, write_learning_curves
+
+        pngs = [*learning_curve_paths(table.grid, out_dir), out_dir / f"{table.grid.name}_bars.png"]
     for path in [p for p, _ in texts] + pngs:
         if path.is_dir():
             raise UserError(f"{str(path)!r}, where a table file goes, is a folder", "move or remove that folder")
@@ -59,12 +63,10 @@ def write_outputs(table: Table, formats: Iterable[str], results_dir: str | Path 
         write_text(path, render(table))
         written.append(path)
     if figure:
-        from bench.figures import write_bars, write_learning_curves
-
         path = write_learning_curves(table.grid, results_dir, table.profile)
         if path is not None:
             written.append(path)
-        path = write_bars(table, out_dir / f"{table.grid.name}_bars.png")
+        path = write_bars(table, pngs[-1])
         if path is not None:
             written.append(path)
     return written

@@ -11,11 +11,11 @@ DEFAULTS = {"profile": "small", "rows": "all", "seeds": "0,1"}
 def add_parser(sub):
     p = sub.add_parser("probe", help="ridge probes from frozen features to the simulator state (pretrained vs random)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--profile", default=DEFAULTS["profile"], help="profile whose encoder weights are probed (default small)")
+    p.add_argument("--profile", default=DEFAULTS["profile"], help=f"profile whose encoder weights are probed (default {DEFAULTS['profile']})")
     p.add_argument("--task", action="append", default=None, help="tasks (repeatable; default all twelve)")
     p.add_argument("--rows", default=DEFAULTS["rows"], help="all | backbones | sd (SD per layer and timestep) | encoder names "
                    "(their pretrained and random rows), comma-separated")
-    p.add_argument("--seeds", default=DEFAULTS["seeds"], help="seeds of the random twins (default 0,1)")
+    p.add_argument("--seeds", default=DEFAULTS["seeds"], help=f"seeds of the random twins (default {DEFAULTS['seeds']})")
     p.add_argument("--out", default=None,
                    help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
     p.add_argument("--weights", action="append", default=[], metavar="ENCODER=PATH",
@@ -31,18 +31,10 @@ def regenerate_command(args) -> str:
     import shlex
 
     parts = ["bench", "probe"]
-    for flag in ("profile",):
-        if getattr(args, flag) != DEFAULTS[flag]:
-            parts += [f"--{flag}", getattr(args, flag)]
-    for t in args.task or []:
-        parts += ["--task", t]
-    for flag in ("rows", "seeds"):
-        if getattr(args, flag) != DEFAULTS[flag]:
-            parts += [f"--{flag}", getattr(args, flag)]
-    if args.out is not None:
-        parts += ["--out", args.out]
-    for w in args.weights:
-        parts += ["--weights", w]
+    given = (("profile", [args.profile]), ("task", args.task or []), ("rows", [args.rows]), ("seeds", [args.seeds]),
+             ("out", [args.out]), ("weights", args.weights))
+    for flag, values in given:
+        parts += [a for v in values if v is not None and v != DEFAULTS.get(flag) for a in (f"--{flag}", v)]
     return " ".join(shlex.quote(p) for p in parts)
 
 

@@ -18,7 +18,8 @@ CODE_DIRS = ("pretraining", "encoders")
 def code_digest() -> str:
     """sha256 of every ``.py`` file under CODE_DIRS (paths and bytes): a resume point written by other code
     is another run's."""
-    root = Path(__file__).resolve().parents[2]
+    from bench.provenance import REPO_ROOT as root
+
     h = hashlib.sha256()
     for d in CODE_DIRS:
         for f in sorted((root / d).rglob("*.py")):
