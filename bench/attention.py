@@ -407,6 +407,10 @@ def run_figure(task: str | None, method: str | None, seed: int = 0, profile: str
     cfg, demos, encoder, condition, trained = load_run(task, method, seed, profile, overrides, run, notes,
                                                        episode=episode)
     check_choices(condition_groups(condition), condition.token_labels(), visual_tokens, words)
+    if resolution is not None and resolution > cfg.profile.image_size:  # (B, 77, R, R) maps: 1000 is ~2 GB
+        raise_user(f"--resolution {resolution} is over the frames' side ({cfg.profile.image_size} px in profile "
+                   f"{cfg.profile.name!r})", f"give at most {cfg.profile.image_size}, e.g. "
+                   f"{cfg.profile.image_size // 8} (the latent grid), or leave --resolution out")
     ep = demos.episodes[episode]
     ep_frames = torch.from_numpy(demo_frames(cfg.task, DemoSet(demos.task, [ep], demos.meta), cfg.profile.image_size))
     times = choose_times(len(ep_frames), columns)

@@ -548,12 +548,6 @@ def _labels(specs: Sequence[RunSpec]) -> tuple[str, ...]:
     return tuple(out)
 
 
-def parse_list(text: str | None) -> list[str] | None:
-    if not text:
-        return None
-    return [t.strip() for t in text.split(",") if t.strip()]
-
-
 def logging_overrides(tensorboard: bool = False, wandb: bool = False, wandb_project: str = "",
                       wandb_entity: str = "") -> dict[str, Any]:
     """Experiment-logging settings, off by default, handed to the run function as ``logging.*`` overrides
@@ -571,4 +565,4 @@ def logging_overrides(tensorboard: bool = False, wandb: bool = False, wandb_proj
 
 
 __all__ = ["RunSpec", "Outcome", "Plan", "Summary", "SlurmOptions", "RayOptions", "check_ray_address", "check_ray_reachable", "plan", "sweep", "execute",
-           "run_local", "run_slurm", "run_ray", "logging_overrides", "parse_list", "LAUNCHERS"]
+           "run_local", "run_slurm", "run_ray", "logging_overrides", "LAUNCHERS"]

@@ -42,7 +42,7 @@ def bench(*args, cwd=None):
     (["report", "--out", ""], "--out is empty"),  # each of these four was taken as its default
     (["eval", "--run", "", "--episodes", "1"], "--run is empty"),
     (["eval", "--run", "results/runs/x.json", "--results-dir", ""], "--results-dir is empty"),
-    (["perf", "--encoders", ""], "--encoders names no encoder"),
+    (["perf", "--encoders", ""], "--encoders '' names no encoder"),
     (["run", "--task", "hammer", "--method", "scr", "--set", "profile.eval_every=0"],
      "give 1 or more (epochs between evaluations)"),
     (["run", "--task", "hammer", "--method", "scr", "--device", "cpu", "--set", "profile.device=cuda"],
@@ -52,11 +52,27 @@ def bench(*args, cwd=None):
     (["demos", "--task", "hammer", "--episodes", "2"], "--episodes applies to --verify"),  # was: generation ran
     (["demos", "--verify", "--force"], "--force does not apply to --verify"),
     (["demos", "--verify", "--count", "3"], "--count does not apply to --verify"),
-    (["run", "--task", "hammer", "--task", "hammer", "--method", "scr"], "--task hammer is named twice"),
+    (["run", "--task", "hammer", "--task", "hammer", "--method", "scr"], "--task names 'hammer' twice"),
+    (["run", "--task", "hammer,hammer", "--method", "scr"], "--task names 'hammer' twice"),
     (["attention", "--run", "results/runs/tiny/metaworld/hammer/scr/seed0.json", "--profile", "tinny"],
      "--profile with --run"),  # was: ignored, misspelled or not
-    (["demos", "--task", ""], "empty --task"),  # was: every task's demos, hours of planning
-    (["demos", "--task", ","], "empty --task"),
+    (["demos", "--task", ""], "--task '' names no task"),  # was: every task's demos, hours of planning
+    (["demos", "--task", ","], "--task ',' names no task"),
+    # one reading of name lists everywhere: a stray comma or a repeated name was dropped silently
+    (["sweep", "table1", "--tasks", "walker-stand,", "--dry-run"], "--tasks 'walker-stand,' has an empty task name"),
+    (["sweep", "table1", "--methods", "scr,,orca", "--dry-run"], "--methods 'scr,,orca' has an empty method name"),
+    (["sweep", "table1", "--methods", "scr,scr", "--dry-run"], "--methods names 'scr' twice"),
+    (["demos", "--task", "hammer", "--task", "hammer"], "--task names 'hammer' twice"),
+    (["demos", "import", "x.pickle", "--task", "hammer,"], "--task 'hammer,' has an empty task name"),
+    (["expert", "list", "--task", "walker-stand,"], "--task 'walker-stand,' has an empty task name"),
+    (["probe", "--rows", "sd,,clip"], "--rows 'sd,,clip' has an empty row name"),
+    (["probe", "--task", "hammer,hammer"], "--task names 'hammer' twice"),
+    (["perf", "--sizes", "tiny,tiny"], "--sizes names 'tiny' twice"),
+    (["figure", "fig3a", "--tasks", "hammer,"], "--tasks 'hammer,' has an empty task name"),
+    (["attention", "--task", "hammer", "--method", "text-caption", "--words", "hammer,"],
+     "--words 'hammer,' has an empty word name"),
+    (["attention", "--task", "hammer", "--method", "text-caption", "--resolution", "1000"],
+     "--resolution 1000 is over the frames' side (64 px in profile 'tiny')"),  # was: 2 GB of maps
     (["pretrain", "--list", "nosuch"], "--list takes no names"),
     (["pretrain", "--list", "--steps", "5"], "--list takes no --steps"),
     (["pretrain", "clip-small", "--out", ""], "--out is empty"),
@@ -75,6 +91,13 @@ def test_bad_input_is_one_clear_line(args, expect):
     assert expect in out.stderr
     assert "Traceback" not in out.stderr
     assert out.stderr.startswith("bench: error:")
+
+
+def test_run_takes_tasks_repeated_or_comma_separated_as_demos_and_probe_do():
+    from bench.commands.run import resolve_tasks
+
+    assert resolve_tasks(None, ["walker-stand, reacher-easy", "hammer"]) == ["walker-stand", "reacher-easy", "hammer"]
+    assert resolve_tasks("dmc", None) == ["cheetah-run", "finger-spin", "reacher-easy", "walker-stand", "walker-walk"]
 
 
 def test_expert_list_shows_the_asked_for_tasks():

@@ -1,10 +1,9 @@
 """bench attention: cross-attention maps of the U-Net per context token over a demo episode (a PNG)."""
 from __future__ import annotations
 
-from bench.errors import UserError
-
-
+from bench.commands._lists import name_list
 from bench.commands.run import PROFILE_HELP
+from bench.errors import UserError
 
 
 def add_parser(sub):
@@ -71,7 +70,7 @@ def run(args) -> int:
         args.task, args.method, seed=args.seed or 0, profile=args.profile or "tiny", overrides=parse_assignments(args.set),
         run=args.run, columns=args.columns, episode=args.episode,
         visual_tokens=_ints(args.visual_tokens, "--visual-tokens"),
-        words=[w.strip() for w in args.words.split(",") if w.strip()] if args.words else None,
+        words=name_list(args.words, "--words", "word", "button,press"),
         out=args.out, resolution=args.resolution, scores=args.scores)
     for note in notes:
         print(f"note: {note}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import time
 
+from bench.commands._lists import name_list
 from bench.errors import UserError, unknown_name
 
 SUITES = ("dmc", "metaworld", "adroit", "libero")
@@ -49,9 +50,8 @@ def select_tasks(suite: str | None, tasks: list[str] | None) -> list:
 
     if suite is not None and suite != "all" and suite not in SUITES:
         raise unknown_name("suite", suite, SUITES + ("all",))
-    names = [n for t in (tasks or []) for n in t.split(",") if n.strip()]
-    if tasks is not None and not names:  # an empty --task is not "every task": that is hours of planning
-        raise UserError(f"empty --task {','.join(tasks)!r}", "name a task (`bench list tasks`), or drop --task for all")
+    # An empty --task is not "every task": that is hours of planning.
+    names = name_list(tasks, "--task", "task", "walker-stand,hammer", "every task") or []
     if names:
         specs = [TASKS.get(n) for n in names]
         if suite not in (None, "all"):
@@ -256,7 +256,7 @@ def _import(args) -> int:
 
     if not args.file:
         raise UserError("`bench demos import` needs the file to import (a CortexBench .pickle or a LIBERO .hdf5)", "bench demos import FILE --task TASK")
-    names = [n for t in (args.task or []) for n in t.split(",") if n]
+    names = name_list(args.task, "--task", "task", "walker-stand") or []
     if len(names) != 1:
         raise UserError("`bench demos import` needs exactly one --task", "bench demos import FILE --task TASK")
     if str(args.file).endswith((".hdf5", ".h5")):  # LIBERO's official demos (suites/libero_import.py)

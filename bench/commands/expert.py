@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import time
 
+from bench.commands._lists import name_list
+
 
 def add_parser(sub):
     p = sub.add_parser("expert", help="train the RL experts (SAC on the true state) that can make DMC's demos",
@@ -37,7 +39,7 @@ def run(args) -> int:
     from suites.sac import expert_dir, train_sac, training_settings, write_expert
 
     sac = _sac_tasks()
-    names = [n for t in (args.task or []) for n in t.split(",") if n]
+    names = name_list(args.task, "--task", "task", "walker-stand", "every task with an RL expert") or []
     specs = [TASKS.get(n) for n in names]  # an unknown name is refused here, before any work
     if args.action == "list":
         if args.force:

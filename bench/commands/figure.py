@@ -1,6 +1,7 @@
 """bench figure NAME: the paper's figures that are drawn from records (tables have `bench table`)."""
 from __future__ import annotations
 
+from bench.commands._lists import name_list
 from bench.errors import UserError
 
 #: Figure name -> what it shows.  Cross-attention figures (Fig. 1 b/c, 5, A, B) need a model: `bench attention`.
@@ -40,10 +41,7 @@ def run(args) -> int:
 
     check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks is not None else None
-    if tasks == []:
-        raise UserError(f"--tasks {args.tasks!r} names no task", "name at least one, comma-separated, or leave "
-                        "--tasks out for every task with records")
+    tasks = name_list(args.tasks, "--tasks", "task", "walker-stand,hammer", "every task with records")
     for t in tasks or []:
         TASKS.get(t)
     if args.out:

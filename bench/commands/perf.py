@@ -1,6 +1,7 @@
 """bench perf: per-frame latency of every encoder at tiny and full size (random full weights) vs Table F."""
 from __future__ import annotations
 
+from bench.commands._lists import name_list
 from bench.errors import UserError
 
 
@@ -47,9 +48,7 @@ def run(args) -> int:
     from bench.io import write_json
     from bench.perf import DEFAULT_ENCODERS, render, run_perf
 
-    sizes = tuple(s.strip() for s in args.sizes.split(",") if s.strip())
-    if not sizes:
-        raise UserError(f"--sizes {args.sizes!r} names no size", "use --sizes tiny,full (or one of them)")
+    sizes = tuple(name_list(args.sizes, "--sizes", "size", "tiny,full"))
     bad = [s for s in sizes if s not in ("tiny", "full")]
     if bad:
         raise UserError(f"unknown size(s) {bad}", "use --sizes tiny,full")
@@ -66,10 +65,8 @@ def run(args) -> int:
     if args.device == "cpu" and args.dtype != "float32":
         raise UserError(f"{args.dtype} weights on the CPU are not a meaningful latency",
                         "use --dtype float32 on the CPU; --precision bf16 for bf16 autocast")
-    if args.encoders is not None and not args.encoders.replace(",", "").strip():  # "" is not "every encoder"
-        raise UserError("--encoders names no encoder", "give a comma list, e.g. --encoders vc1,clip, or leave "
-                        "--encoders out for the default set")
-    encoders = tuple(e.strip() for e in args.encoders.split(",") if e.strip()) if args.encoders else DEFAULT_ENCODERS
+    # "" is not "every encoder"
+    encoders = tuple(name_list(args.encoders, "--encoders", "encoder", "vc1,clip", "the default set") or DEFAULT_ENCODERS)
     check_encoders(encoders)
     if args.json:
         from bench.io import check_writable_file

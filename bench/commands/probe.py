@@ -85,6 +85,7 @@ def run(args) -> int:
     import torch
 
     from bench import probe
+    from bench.commands._lists import name_list
     from bench.errors import UserError
     from bench.io import write_json, write_text
     from bench.profiles import get_profile
@@ -96,7 +97,7 @@ def run(args) -> int:
     if prof.model_size != "full":
         raise UserError(f"profile {prof.name!r} has no pretrained weights to probe",
                         "use --profile small (weights made by `bench pretrain all`)")
-    tasks = [t for spec in (args.task or TASK_NAMES) for t in spec.split(",")]
+    tasks = name_list(args.task, "--task", "task", "walker-stand,hammer", "every corpus task") or list(TASK_NAMES)
     for t in tasks:
         TASKS.get(t)
         if t not in TASK_NAMES:  # a registered task the corpus has no frames of (LIBERO, a multi-task run)
@@ -118,7 +119,7 @@ def run(args) -> int:
     groups = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
               "sd": probe.sd_rows()}
     rows = []
-    for item in args.rows.split(","):
+    for item in name_list(args.rows, "--rows", "row", "sd,clip"):
         picked = groups.get(item) or [r for r in probe.backbone_rows() if r.encoder == item]
         if not picked:
             names = ", ".join(sorted({r.encoder for r in probe.backbone_rows()}))

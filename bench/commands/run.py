@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sys
 
+from bench.commands._lists import name_list
 from bench.errors import UserError
 
 #: ``--profile``'s help, shared by every command that takes one.
@@ -15,7 +16,7 @@ def add_parser(sub):
                        description="Examples: bench run --suite metaworld --method scr --seeds 0,1,2; "
                                    "bench run --suite dmc --cond coop; bench run --task hammer --method state-oracle")
     p.add_argument("--suite", help="every task of a suite: dmc, metaworld, adroit, libero")
-    p.add_argument("--task", action="append", help="a task (repeatable; default: all tasks of --suite)")
+    p.add_argument("--task", action="append", help="a task (repeatable or comma-separated; default: all tasks of --suite)")
     p.add_argument("--method", help="a registered method (bench list methods)")
     p.add_argument("--cond", "--condition", dest="cond", help="a condition; with --encoder (default sd15) picks the method")
     p.add_argument("--encoder", help="an encoder (default sd15 when --cond is given)")
@@ -63,12 +64,11 @@ def resolve_tasks(suite: str | None, tasks: list[str] | None) -> list[str]:
     from bench.errors import unknown_name
     from bench.registry import TASKS
 
+    # A task named twice would run twice, the second finding the first's record: refused as repeated seeds are.
+    tasks = name_list(tasks, "--task", "task", "walker-stand,reacher-easy")
     if tasks:
         for t in tasks:
             TASKS.get(t)
-        twice = sorted({t for t in tasks if tasks.count(t) > 1})
-        if twice:  # it would run twice, the second finding the first's record: as repeated seeds are refused
-            raise UserError(f"--task {twice[0]} is named twice", "name each task once")
         if suite:
             wrong = [t for t in tasks if TASKS.get(t).suite != suite]
             if wrong:

@@ -83,7 +83,8 @@ def check_flags_apply(args) -> None:
 def run(args) -> int:
     from bench.commands.run import collect_overrides, default_seeds, parse_seeds
     from bench.profiles import get_profile
-    from bench.sweep import RayOptions, SlurmOptions, logging_overrides, parse_list, sweep
+    from bench.commands._lists import name_list
+    from bench.sweep import RayOptions, SlurmOptions, logging_overrides, sweep
 
     from bench.errors import UserError
 
@@ -108,9 +109,8 @@ def run(args) -> int:
         check_ray_address(args.ray_address)
         if not args.dry_run:
             check_ray_reachable(args.ray_address)
-    for flag, text in (("--tasks", args.tasks), ("--methods", args.methods)):
-        if text is not None and not parse_list(text):
-            raise UserError(f"empty {flag}", f"name at least one, comma-separated, or leave {flag} out for the whole grid")
+    tasks = name_list(args.tasks, "--tasks", "task", "walker-stand,reacher-easy", "the whole grid")
+    methods = name_list(args.methods, "--methods", "method", "scr,orca", "the whole grid")
     overrides = collect_overrides(args)
     overrides.update(logging_overrides(args.tensorboard, args.wandb, args.wandb_project, args.wandb_entity))
     if args.launcher == "local" and not args.dry_run:  # runs start here: CUDA must be here (slurm/ray: on the nodes)
@@ -122,7 +122,7 @@ def run(args) -> int:
     seeds = parse_seeds(args.seeds, default_seeds(profile, overrides))
     summary = sweep(
         args.tables, launcher=args.launcher, profile=profile.name, seeds=seeds,
-        jobs=args.jobs, results_dir=args.results_dir, tasks=parse_list(args.tasks), methods=parse_list(args.methods),
+        jobs=args.jobs, results_dir=args.results_dir, tasks=tasks, methods=methods,
         overrides=overrides or None, force=args.force, dry_run=args.dry_run,
         slurm=SlurmOptions(partition=args.slurm_partition, gpus=args.slurm_gpus, cpus=args.slurm_cpus,
                            time=args.slurm_time, mem_gb=args.slurm_mem_gb,
