@@ -55,7 +55,14 @@ dense losses on the patch tokens as shipped (sigmoid 4.03 at step 500, 494 s): 0
 the token (SiglipVisionModel has none), and 0.364 with it prepended at probing, vs the twin's 0.389 (seed 0),
 5/12 both.  A control, not a recipe: CLIP's InfoNCE (same-text pairs all positives, CLIP's temperature) in place of
 the sigmoid loss on this tower, the dense losses as shipped, probes 0.373 (6/12) vs the twin's 0.389: the loss is
-not what loses the state here, where the same InfoNCE on open_clip's ViT (clip-small) gains.
+not what loses the state here, where the same InfoNCE on open_clip's ViT (clip-small) gains.  Two more controls,
+each one change from a recipe above, to separate the tower from the rest: CLIP's InfoNCE alone (no dense losses,
+CLIP's 600 steps) on this tower and text tower, 0.354 (3/12), as low as the sigmoid loss alone (0.359); and the
+shipped recipe with clip-small's text side in place of SigLIP's text tower (transformers' ``CLIPTextModel`` of
+width 64, causal, pooled at <eos>, a linear map to 128), 0.360 (4/12; sigmoid 4.26 at step 500).  With either loss
+and either text tower, contrastive training of this image tower loses the state that training open_clip's ViT of
+the same width, depth and patch keeps: what differs is the tower (no pre-norm, no class token, the
+attention-pooling head whose loss reaches every last-block patch token).
 """
 from __future__ import annotations
 
