@@ -5,6 +5,7 @@ frozen encoder from its config and loads only the trained state.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -114,6 +115,15 @@ def method_for(encoder: str | None, condition: str | None) -> str:
     return f"{encoder}+{condition or 'none'}"
 
 
+@contextlib.contextmanager
+def _method_says(meth: Method):
+    try:
+        yield
+    except UserError as e:
+        raise UserError(f"method {meth.name!r} (registered in {METHODS.module_of(meth.name)}): {e.problem}",
+                        e.fix) from None
+
+
 def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tiny",
                 overrides: dict[str, Any] | None = None, check_weights: bool = True) -> RunConfig:
     """Names + ``section.key`` overrides -> a typed RunConfig; UserError for anything invalid.
@@ -136,7 +146,8 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
         raise UserError(f"encoder.{ignored[0]} is not read by profile {prof.name!r}, which builds tiny models "
                         "with seeded random weights", "drop it, or use a profile that loads weights "
                         "(--profile small or paper)")
-    enc = override(profile_encoder(meth.encoder, prof), meth.encoder_options, "encoder.")
+    with _method_says(meth):  # the method's own names and options: errors name the file that wrote them
+        enc = override(profile_encoder(meth.encoder, prof), meth.encoder_options, "encoder.")
     enc = override(enc, sections["encoder"], "encoder.")
     enc.validate()
     cond = None
@@ -144,7 +155,8 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
         if not type(enc).takes_context:
             raise UserError(f"method {meth.name!r} pairs condition {meth.condition!r} with encoder {enc.name!r}, "
                             "which takes no context", "give the method an SD-based encoder or no condition")
-        cond = override(CONDITIONS.get(meth.condition), meth.condition_options, "condition.")
+        with _method_says(meth):
+            cond = override(CONDITIONS.get(meth.condition), meth.condition_options, "condition.")
         cond = override(cond, sections["condition"], "condition.")
         cond.validate()
     elif sections["condition"]:

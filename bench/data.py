@@ -16,6 +16,7 @@ import torch
 from bench.cache import DiskCache
 from bench.device import device_key, feature_chunk, to_device
 from bench.frames import demo_frames
+from conditions.base import check_context
 from suites.demos import DemoSet
 
 CHUNK = 64
@@ -139,6 +140,7 @@ def frame_stages(encoder, condition, raw: torch.Tensor) -> tuple:
     if condition is not None:
         cond_prepared = condition.prepare(raw)
         context = condition(cond_prepared, raw.shape[0])
+        check_context(condition, encoder.text, context, raw.shape[0])
     return prepared, cond_prepared, encoder.features(prepared, context)
 
 
@@ -152,7 +154,10 @@ def _static_features(encoder, condition, raw: torch.Tensor, cache: DiskCache, pr
     prepared = cache.get_or_compute_tensor(prepared_key,
                                            lambda: _chunked(encoder.prepare, raw, progress=label, device=device),
                                            **(prepared_like or {"shape": (len(raw), ...)}))
-    context = condition(None, 1) if condition is not None else None
+    context = None
+    if condition is not None:
+        context = condition(None, 1)
+        check_context(condition, encoder.text, context, 1)
     return _chunked(lambda p: encoder.features(p, context), prepared, progress=label, device=device)
 
 

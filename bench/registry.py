@@ -11,6 +11,7 @@ import dataclasses
 import importlib
 import importlib.util
 import pkgutil
+import sys
 import traceback
 from typing import Generic, Iterator, TypeVar
 
@@ -26,6 +27,8 @@ class Registry(Generic[T]):
         self.package = package
         self.cli_hint = cli_hint
         self._entries: dict[str, T] = {}
+        #: The module that registered each entry, for errors that must name the file.
+        self._modules: dict[str, str] = {}
         self._unlisted: set[str] = set()
         self._discovered = False
 
@@ -38,9 +41,19 @@ class Registry(Generic[T]):
         if not dataclasses.is_dataclass(entry) or isinstance(entry, type):
             raise TypeError(f"{self.kind} entries are dataclass instances, got {entry!r}")
         name = getattr(entry, "name")
+        module = sys._getframe(1).f_globals.get("__name__", "?")
         if name in self._entries and self._entries[name] != entry:
-            raise ValueError(f"{self.kind} {name!r} registered twice with different configs")
+            first = self._modules[name]
+            where = f"by {first} and by {module}" if first != module else f"twice by {module}"
+            raise UserError(f"{self.kind} {name!r} is registered {where}, with different configs",
+                            f"give the new one another name (`bench list {self.kind}s` shows the names taken)")
+        gaps = contract_gaps(entry)
+        if gaps:  # found when the plugin is imported, not when a run reaches the hook
+            raise UserError(f"{self.kind} {name!r} ({type(entry).__name__} in {module}) defines no "
+                            f"{' or '.join(gaps)}", f"add {'them' if len(gaps) > 1 else 'it'} to the class (the "
+                            f"base class's docstrings say what each returns; README: Extending)")
         self._entries[name] = entry
+        self._modules.setdefault(name, module)
         if not listed:
             self._unlisted.add(name)
         return entry
@@ -60,11 +73,16 @@ class Registry(Generic[T]):
         written is the usual cause), not a traceback from inside the registry; discovery is retried next time."""
         try:
             importlib.import_module(name)
+        except UserError:  # the registry's own refusals (a name taken, a hook missing) name the file and fix
+            self._discovered = False
+            raise
         except Exception as e:  # noqa: BLE001 - any error in user plugin code
             self._discovered = False
             line = _plugin_line(name, e)
             where = f" at {line}" if line else ""
-            raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {first_line(e)}{where}",
+            # A SyntaxError's text already ends with its "(file, line N)": the place is said once.
+            what = e.msg if isinstance(e, SyntaxError) and e.msg else first_line(e)
+            raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {what}{where}",
                             f"fix that file, or rename it with a leading '_' to leave it out of `{self.kind}` "
                             "discovery") from e
 
@@ -73,6 +91,11 @@ class Registry(Generic[T]):
         if name not in self._entries:
             raise unknown_name(self.kind, name, self._entries, self.cli_hint)
         return self._entries[name]
+
+    def module_of(self, name: str) -> str:
+        """The module that registered ``name`` (for errors about an entry's own settings)."""
+        self._discover()
+        return self._modules.get(name, "?")
 
     def names(self) -> list[str]:
         self._discover()
@@ -89,6 +112,16 @@ class Registry(Generic[T]):
 
     def __iter__(self) -> Iterator[T]:
         return iter(self.get(n) for n in self.names())
+
+
+def contract_gaps(entry) -> list[str]:
+    """The hooks an entry's class leaves undefined: methods its base marks ``abc.abstractmethod`` (a condition's
+    ``build``), plus what the entry's own ``contract_gaps()`` names (an encoder's either-or hooks).  The bases are
+    plain dataclasses, not ABCs, so nothing else would stop an entry that lacks one until a run calls it."""
+    cls = type(entry)
+    gaps = [n for n in dir(cls) if getattr(getattr(cls, n, None), "__isabstractmethod__", False)]
+    own = getattr(entry, "contract_gaps", None)
+    return gaps + [g for g in (own() if callable(own) else []) if g not in gaps]
 
 
 def _plugin_line(module: str, e: BaseException) -> str:

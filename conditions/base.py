@@ -94,3 +94,18 @@ class Condition(nn.Module):
 
     def learnable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+
+def check_context(condition: Condition, text, context: torch.Tensor, batch_size: int) -> None:
+    """UserError unless ``context`` is (batch_size or 1, L, D), L and D the text encoder's (77 and its width for
+    SD 1.5): the U-Net's cross-attention takes any length, so a wrong one would run on and be recorded as ok."""
+    want = (int(text.max_length), int(text.hidden_size))
+    if context.dim() == 3 and tuple(context.shape[1:]) == want and context.shape[0] in (1, batch_size):
+        return
+    from bench.errors import UserError
+
+    name = condition.config.name
+    raise UserError(f"condition {name!r} ({type(condition).__module__}) gave a context of shape "
+                    f"{tuple(context.shape)} for {batch_size} frames, where the encoder's text encoder takes "
+                    f"({batch_size} or 1, {want[0]}, {want[1]})",
+                    f"make its forward(prepared, batch_size) return that shape (conditions/base.py)")

@@ -108,6 +108,17 @@ class EncoderConfig:
         """The Encoder around what a hook built."""
         raise NotImplementedError(f"{type(self).__name__} defines no wrap")
 
+    def contract_gaps(self) -> list[str]:
+        """The hooks ``build``'s template needs and this class lacks (``bench.registry.contract_gaps`` asks at
+        registration): none when it writes its own ``build``, else ``wrap`` and a weight builder."""
+        cls = type(self)
+        if cls.build is not EncoderConfig.build:
+            return []
+        gaps = ["wrap"] if cls.wrap is EncoderConfig.wrap else []
+        if cls.build_tiny is EncoderConfig.build_tiny and cls.pick_weights is EncoderConfig.pick_weights:
+            gaps.append("build_tiny")
+        return gaps
+
     def weights_env_var(self) -> str:
         return "ORCA_WEIGHTS_" + self.name.upper().replace("-", "_").replace(".", "_")
 

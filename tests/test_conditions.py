@@ -76,8 +76,11 @@ def test_condition_contract(name, enc, frames, tmp_path):
         assert cond.learnable_parameters() == sum(trainable.values())
     assert not any(p.requires_grad for p in enc.parameters()), "conditions must not unfreeze the encoder"
     assert enc.features(enc.prepare(frames[:3]), ctx).dim() == 4
-    # The frozen text encoder is not part of the condition's state (checkpoints stay small).
-    assert not any(k.startswith(("text", "model.")) for k in cond.state_dict())
+    # The frozen text encoder (or any part of the encoder) is not in the condition's state, under whatever
+    # attribute name: checkpoints hold only what the condition learns.
+    frozen = {t.data_ptr() for t in enc.state_dict().values()}
+    held = [k for k, t in cond.state_dict().items() if t.data_ptr() in frozen]
+    assert held == [], f"condition {name!r} holds the encoder's tensors {held[:3]} (keep them out of its submodules)"
 
 
 def test_text_conditions_use_the_task_words_and_differ_from_null(enc, frames, tmp_path):
@@ -264,3 +267,29 @@ def test_bad_condition_settings_stop_when_the_run_is_resolved(method, setting, e
 
     with pytest.raises(UserError, match=expect):
         resolve_run("reacher-easy", method, 0, "tiny", setting, check_weights=False)
+
+
+def test_a_context_of_the_wrong_shape_is_named_where_the_u_net_would_run_on(enc, frames):
+    """The U-Net's cross-attention takes any sequence length, so a condition of a new plugin giving 70 tokens
+    would train and be recorded as ok: the first features of a run check the context's shape instead."""
+    from bench.data import frame_stages
+    from bench.errors import UserError
+    from conditions.base import Condition, ConditionConfig
+
+    d = enc.text.hidden_size
+
+    class Fixed(Condition):
+        def __init__(self, shape):
+            super().__init__(ConditionConfig.__new__(ConditionConfig))
+            object.__setattr__(self.config, "name", "mine")
+            self.shape = shape
+
+        def forward(self, prepared, batch_size):
+            return torch.zeros(*self.shape)
+
+    assert frame_stages(enc, Fixed((1, 77, d)), frames[:2])[2].shape[0] == 2  # one context for the batch: fine
+    for shape in ((2, 70, d), (2, 77, d + 1), (77, d), (3, 77, d)):
+        with pytest.raises(UserError) as e:
+            frame_stages(enc, Fixed(shape), frames[:2])
+        assert e.value.problem.startswith(f"condition 'mine' (test_conditions) gave a context of shape {shape} for 2 "
+                                          f"frames, where the encoder's text encoder takes (2 or 1, 77, {d})")

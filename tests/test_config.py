@@ -227,3 +227,28 @@ def test_a_list_setting_takes_json_list_syntax_too():
     assert as_json == (0, 1)
     with pytest.raises(UserError, match="not a JSON list"):
         resolve_run("hammer", "scr", 0, "tiny", parse_assignments(["profile.seeds=[0,1"]))
+
+
+def test_a_methods_own_bad_names_and_options_name_the_method_and_its_file(monkeypatch):
+    """A new row's typo (an unknown condition, a misspelt option) says which method and file it came from;
+    a user's own --set typo stays the user's."""
+    from bench.methods import Method
+    from bench.registry import METHODS
+
+    METHODS.names()  # discovered first, so the rows below are not overwritten by discovery
+    rows = {"bad-cond": Method("bad-cond", "sd15", "text-simpel"),
+            "bad-option": Method("bad-option", "sd15", "text-simple", condition_options={"promt": "x"})}
+    for name, row in rows.items():
+        monkeypatch.setitem(METHODS._entries, name, row)
+        monkeypatch.setitem(METHODS._modules, name, "bench.methods.mine")
+    with pytest.raises(UserError) as e:
+        resolve_run("hammer", "bad-cond", 0, check_weights=False)
+    assert e.value.problem.startswith("method 'bad-cond' (registered in bench.methods.mine): unknown condition "
+                                      "'text-simpel'")
+    with pytest.raises(UserError) as e:
+        resolve_run("hammer", "bad-option", 0, check_weights=False)
+    assert e.value.problem.startswith("method 'bad-option' (registered in bench.methods.mine): unknown setting "
+                                      "'condition.promt'")
+    with pytest.raises(UserError) as e:
+        resolve_run("hammer", "text-simple", 0, "tiny", {"condition.promt": "x"}, check_weights=False)
+    assert e.value.problem.startswith("unknown setting 'condition.promt'")

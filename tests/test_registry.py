@@ -66,8 +66,73 @@ def test_register_rejects_conflicting_duplicates():
 
     reg.register(Thing("a"))
     reg.register(Thing("a"))  # the same config again is fine (re-import)
-    with pytest.raises(ValueError):
+    with pytest.raises(UserError) as e:
         reg.register(Thing("a", size=2))
+    assert "thing 'a' is registered twice by test_registry" in e.value.problem
+
+
+def test_a_name_taken_by_another_plugin_names_both_files_and_not_the_rename_fix(tmp_path, monkeypatch):
+    """A new file registering a shipped name: both modules named, and the fix is another name, not the
+    import-error fix of renaming a file with '_' (which would drop the shipped file's entries)."""
+    entry = "import dataclasses\nfrom {pkg} import REG\n@dataclasses.dataclass(frozen=True)\nclass T:\n" \
+            "    name: str\n    size: int = {size}\nREG.register(T('scr'))\n"
+    package = _plugin_package(tmp_path, monkeypatch, {})
+    (tmp_path / package / "__init__.py").write_text("from bench.registry import Registry\nREG = Registry('method', __name__)\n")
+    (tmp_path / package / "a_shipped.py").write_text(entry.format(pkg=package, size=1))
+    (tmp_path / package / "mine.py").write_text(entry.format(pkg=package, size=2))
+    import importlib
+
+    reg = importlib.import_module(package).REG
+    with pytest.raises(UserError) as e:
+        reg.names()
+    assert e.value.problem == ("method 'scr' is registered by myplugins.a_shipped and by myplugins.mine, "
+                               "with different configs")
+    assert "another name" in e.value.fix and "'_'" not in e.value.fix
+
+
+def test_an_entry_missing_a_hook_is_refused_when_registered_not_when_a_run_calls_it():
+    from conditions.base import ConditionConfig
+    from encoders.base import EncoderConfig
+
+    @dataclasses.dataclass(frozen=True)
+    class Typo(ConditionConfig):
+        def bulid(self, inputs):  # the misspelt build: the base's abstract one stays
+            return None
+
+    with pytest.raises(UserError) as e:
+        Registry("condition", "bench.methods").register(Typo(name="typo"))
+    assert e.value.problem == "condition 'typo' (Typo in test_registry) defines no build"
+
+    @dataclasses.dataclass(frozen=True)
+    class NoWrap(EncoderConfig):
+        def build_tiny(self, seed):
+            return None
+
+    @dataclasses.dataclass(frozen=True)
+    class Nothing(EncoderConfig):
+        pass
+
+    @dataclasses.dataclass(frozen=True)
+    class OwnBuild(EncoderConfig):  # as encoders/state.py: its own build needs no hooks
+        def build(self, model_size, seed=0):
+            return None
+
+    reg = Registry("encoder", "bench.methods")
+    with pytest.raises(UserError) as e:
+        reg.register(NoWrap(name="nowrap"))
+    assert e.value.problem.endswith("defines no wrap")
+    with pytest.raises(UserError) as e:
+        reg.register(Nothing(name="nothing"))
+    assert e.value.problem.endswith("defines no wrap or build_tiny")
+    assert reg.register(OwnBuild(name="own")).name == "own"
+
+
+def test_every_registered_entry_defines_its_hooks():
+    from bench.registry import contract_gaps
+
+    for reg in (CONDITIONS, ENCODERS):
+        for entry in reg:
+            assert contract_gaps(entry) == [], entry.name
 
 
 def test_discovery_imports_no_heavy_library():
@@ -115,6 +180,7 @@ def test_a_plugin_error_names_the_plugins_own_line(tmp_path, monkeypatch):
     with pytest.raises(UserError) as e:
         Registry("condition", package).names()  # uses.py's turn comes after syn.py's: syn.py fails first
     assert "SyntaxError" in e.value.problem and f"{tmp_path / 'myplugins' / 'syn.py'}:2" in e.value.problem
+    assert e.value.problem.count("syn.py") == 1  # the place once, not also SyntaxError's "(syn.py, line 2)"
     (tmp_path / "myplugins" / "syn.py").unlink()
     with pytest.raises(UserError) as e:
         Registry("condition", package).names()
