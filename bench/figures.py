@@ -122,7 +122,7 @@ def learning_curves_figure(grid: Grid, frame: pd.DataFrame, profile: str, kind: 
            "markers": "markers = mean over seeds at each point",
            "bands": "line = mean over seeds, band = " + ("95% CI (seeds, then episodes)" if kind == "metric"
                                                         else "min..max over seeds")}[style]
-    fig.suptitle(f"{grid.name} ({grid.paper_table}): {what}, profile {profile}; {how}", fontsize=9)
+    fig.suptitle(f"{grid.title}: {what}, profile {profile}; {how}", fontsize=9)
     if style != "points":  # one legend for every panel (per-panel legends cover the curves)
         handles = {}
         for ax in axes:
@@ -245,7 +245,7 @@ def bars_figure(table: Table):
         ax.set_ylim(0, top * 1.12)
         ax.set_xticks(range(len(grid.rows)))
         ax.set_xticklabels([r.label for r in grid.rows], rotation=60, ha="right", fontsize=6)
-    fig.suptitle(f"{grid.name} ({grid.paper_table}), profile {table.profile}: mean over seeds of each run's best "
+    fig.suptitle(f"{grid.title}, profile {table.profile}: mean over seeds of each run's best "
                  "evaluation; error bar = 95% CI (seeds, then episodes); \u2013 = no record", fontsize=9)
     return fig
 

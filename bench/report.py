@@ -114,7 +114,7 @@ def _grid_section(grid, frame: pd.DataFrame, results_dir: Path, profile: str, fi
     from bench.tables import build_table, compare_markdown, has_paired, paired_markdown, to_markdown
 
     table = build_table(grid, results_dir, profile, frame=frame)
-    parts = [f'<h2 id="{grid.name}">{html.escape(grid.name)} ({html.escape(grid.paper_table)})</h2>',
+    parts = [f'<h2 id="{grid.name}">{html.escape(grid.title)}</h2>',
              markdown_html(to_markdown(table))]
     if has_paired(table):
         parts += ["<h3>Against SCR (paired)</h3>", markdown_html(paired_markdown(table))]
@@ -272,7 +272,7 @@ def build_report(results_dir: str | Path = "results", profile: str = "tiny", out
             empty.append(grid.name)
             continue
         sections.append(_grid_section(grid, sub, results_dir, profile, files))
-        toc.append((grid.name, f"{grid.name} ({grid.paper_table})"))
+        toc.append((grid.name, grid.title))
     for key, title, text in (("figures", "Figures", _figures_section(results_dir, profile, files)),
                              ("probe", "Probe", _probe_section(results_dir, files)),
                              ("attention", "Attention", _attention_section(results_dir, profile, files))):

@@ -26,8 +26,16 @@ MAX_CI_WIDTH = 20.0
 PARAM_COLUMNS = {"learnable_params": "learnable", "total_params": "total_params", "latency": "latency_ms"}
 
 
+def check_comparable(grid: Grid) -> None:
+    """UserError for a grid of one's own: it mirrors no table of the paper, so there is nothing to compare."""
+    if not grid.in_paper:
+        raise UserError(f"table {grid.name!r} is not a table of the paper (its Grid names no paper_table), so it "
+                        "has no paper numbers to compare with", "drop --compare paper for it")
+
+
 def paper_numbers(grid: Grid, directory: str | Path | None = None) -> pd.DataFrame:
     """The paper's numbers for ``grid``: method, column (task or mean:<suite>), paper_mean, paper_std."""
+    check_comparable(grid)
     rows: list[dict] = []
     for r in read_rows(grid.name, directory):
         rows.append(dict(method=r["method"], column=f"mean:{r['suite']}" if r["task"] == "mean" else r["task"],

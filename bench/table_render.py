@@ -44,7 +44,8 @@ def backbone_footnotes(table: Table) -> dict[str, tuple[str, str]]:
             continue
         what = ", ".join(b + (f" (encoder {_encoder_name(row.method)}, arch {a})" if a else "") for b, a in ran)
         text = (f"{row.label}: the paper prints {row.info[idx]}; the runs used {what}. The paper's label is "
-                "kept for comparability.")
+                "kept for comparability." if grid.in_paper else
+                f"{row.label}: the grid says {row.info[idx]}; the runs used {what}.")
         if table.model_sizes != ("full",):
             text += f" (At model size {'/'.join(table.model_sizes)}: a small config of that architecture's class.)"
         if text not in texts:
@@ -108,8 +109,9 @@ def caption(table: Table) -> str:
     bold = (" Bold: the best of a column, only when it is unique at the shown precision (ties: no bold)."
             if table.grid.kind == "score" else "")
     return (f"{table.grid.caption} Measured by orca-bench: profile {table.profile}, {seeds}, mean "
-            f"\u00b1 sample std over seeds of each run's best evaluation (mirrors the paper's "
-            f"{table.grid.paper_table}).{bold} {provenance_sentence(table)}")
+            f"\u00b1 sample std over seeds of each run's best evaluation"
+            + (f" (mirrors the paper's {table.grid.paper_table})" if table.grid.in_paper else "")
+            + f".{bold} {provenance_sentence(table)}")
 
 
 def notes(table: Table) -> list[str]:
@@ -167,7 +169,7 @@ def to_markdown(table: Table) -> str:
     cols = table.columns
     header = [grid.row_header, *grid.info_columns, *_measured_headers(grid)]
     header += [f"{c.group} mean" if c.is_mean else c.label for c in cols]
-    lines = [f"**{grid.name}** ({grid.paper_table} of the paper). {caption(table)}", "",
+    lines = [f"**{grid.name}** ({grid.source}). {caption(table)}", "",
              "| " + " | ".join(header) + " |",
              "|" + "|".join([":--"] * (1 + len(grid.info_columns) + len(grid.measured_columns))
                             + ["--:"] * len(cols)) + "|"]
@@ -201,7 +203,7 @@ def _efficiency_values(table: Table, method: str) -> list[str]:
 
 def _efficiency_markdown(table: Table) -> str:
     grid = table.grid
-    lines = [f"**{grid.name}** ({grid.paper_table} of the paper). {grid.caption} Measured by orca-bench: "
+    lines = [f"**{grid.name}** ({grid.source}). {grid.caption} Measured by orca-bench: "
              f"profile {table.profile}, medians over the records of {', '.join(grid.tasks)}. "
              f"{provenance_sentence(table)}", "",
              "| Methods | #Params | #Learnable | Time |", "|:--|--:|--:|--:|"]

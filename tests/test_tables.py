@@ -359,9 +359,45 @@ def test_compare_parameter_counts(tmp_path):
     assert "| Ours | 480.1M | 10.6M | 48ms |" in md and "| VC-1 | \u2013 | \u2013 | \u2013 |" in md
 
 
+def test_a_grid_of_ones_own_renders_as_its_own_and_is_not_compared_with_the_paper(tmp_path, monkeypatch):
+    """What README's Extending says: Table 1's rows plus one's own, in one file, with no paper_table."""
+    from bench import cli
+    from bench.errors import UserError
+    from bench.table_compare import check_comparable
+
+    t1 = GRIDS.get("table1")
+    mine = Grid(name="mine", caption="Mine.", rows=(*t1.rows[:2], Row("scr", "SCR again", ("SD 1.5",))),
+                groups=(Group("adroit", "Adroit", ("pen",), ("Pen",)),), info_columns=t1.info_columns)
+    put(tmp_path, "pen", "scr", 0, [80] * 5)
+    md = table_render.to_markdown(table_model.build_table(mine, tmp_path, "tiny", n_boot=10))
+    assert md.startswith("**mine** (a table of its own, not in the paper). Mine. Measured by orca-bench")
+    assert "mirrors the paper" not in md and mine.title == "mine (not in the paper)"
+    with pytest.raises(UserError) as e:
+        check_comparable(mine)
+    assert "'mine' is not a table of the paper" in e.value.problem
+    monkeypatch.setitem(GRIDS._entries, "mine", mine)
+    assert cli.main(["table", "mine", "--compare", "paper", "--results-dir", str(tmp_path)]) == 2
+    assert not (tmp_path / "tables").exists()  # refused before any table is written
+    assert cli.main(["table", "mine", "--results-dir", str(tmp_path)]) == 0
+    assert (tmp_path / "tables" / "tiny" / "mine.md").read_text().startswith("**mine** (a table of its own")
+
+
+def test_a_table_with_no_records_names_the_override_labels_that_have_some(tmp_path, capsys):
+    from bench import cli
+
+    put(tmp_path, "pen", "scr", 0, [80] * 5, profile="tiny-1a2b3c4d")  # made with a result-changing --set
+    assert cli.main(["table", "table2", "--results-dir", str(tmp_path), "--quiet"]) == 0
+    assert ("note: no records of table2 under profile 'tiny'; runs made with result-changing --set settings are "
+            "under their own labels: tiny-1a2b3c4d (e.g. `bench table table2 --profile tiny-1a2b3c4d`)"
+            in capsys.readouterr().err)
+    assert cli.main(["table", "table2", "--results-dir", str(tmp_path), "--profile", "tiny-1a2b3c4d", "--quiet"]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
 def test_unregistered_rows_are_named_never_filled(tmp_path):
-    grid = Grid("ghost", "Table Z", "tab:z", "Ghosts.", rows=(Row("scr", "SCR"), Row("no-such-method", "Ghost")),
-                groups=(Group("adroit", "Adroit", ("pen", "no-such-task"), ("Pen", "Nowhere")),))
+    grid = Grid("ghost", "Ghosts.", rows=(Row("scr", "SCR"), Row("no-such-method", "Ghost")),
+                groups=(Group("adroit", "Adroit", ("pen", "no-such-task"), ("Pen", "Nowhere")),),
+                paper_table="Table Z", paper_label="tab:z")
     put(tmp_path, "pen", "scr", 0, [80] * 5)
     t = table_model.build_table(grid, tmp_path, "tiny", n_boot=10)
     md = table_render.to_markdown(t)
@@ -423,7 +459,7 @@ def test_cli_errors(results, capsys):
 # --- grids and the paper's numbers ------------------------------------------------------------------------
 def test_every_score_grid_has_paper_numbers_matching_its_rows_and_columns():
     for grid in GRIDS:
-        if grid.kind != "score":
+        if grid.kind != "score" or not grid.in_paper:  # a grid of one's own has no paper numbers
             continue
         df = pd.read_csv(PAPER / f"{grid.name}.csv")
         assert set(df["table"]) == {grid.name}
@@ -517,7 +553,7 @@ def test_grids_are_consistent():
         assert len(set(grid.methods)) == len(grid.methods), grid.name
         assert all(i < len(grid.rows) for i in grid.rules_before)
     with pytest.raises(ValueError):
-        Grid("bad", "T", "l", "c", rows=(Row("x", "X", ("a",)),), groups=(Group("s", "S", ("t",), ("T",)),))
+        Grid("bad", "c", rows=(Row("x", "X", ("a",)),), groups=(Group("s", "S", ("t",), ("T",)),))
 
 
 def test_metric_values_are_never_typed_into_tables():

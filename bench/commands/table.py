@@ -2,10 +2,10 @@
 each method beside SCR (paired), optionally beside the paper's reported numbers."""
 from __future__ import annotations
 
-from bench.errors import UserError
-
+import sys
 
 from bench.commands.run import PROFILE_HELP
+from bench.errors import UserError
 
 
 def add_parser(sub):
@@ -33,7 +33,7 @@ def run(args) -> int:
 
     if args.list:
         for g in GRIDS:
-            print(f"{g.name:14s} {g.paper_table:8s} {len(g.methods)} methods x {len(g.tasks)} tasks  "
+            print(f"{g.name:14s} {g.paper_table or 'own':8s} {len(g.methods)} methods x {len(g.tasks)} tasks  "
                   f"{g.caption.split(':')[0]}")
         return 0
     if not args.tables:
@@ -56,6 +56,11 @@ def run(args) -> int:
     check_writable_dir(args.results_dir, "--results-dir")  # the tables are written under it
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     formats = FORMATS if fmt == "all" else (fmt,)
+    if args.compare:
+        from bench.table_compare import check_comparable
+
+        for grid in resolve(args.tables):  # before any table is written
+            check_comparable(grid)
     for grid in resolve(args.tables):
         table = build_table(grid, args.results_dir, profile)
         paths = write_outputs(table, formats, args.results_dir, compare=args.compare, figure=fmt == "all")
@@ -66,4 +71,18 @@ def run(args) -> int:
             if args.compare:
                 print(compare_markdown(table))
         print("wrote " + ", ".join(str(p) for p in paths))
+        if table.seeds_range()[1] == 0:  # records made with --set live under their own label
+            others = override_labels(args.results_dir, profile)
+            if others:
+                print(f"note: no records of {grid.name} under profile {profile!r}; runs made with result-changing "
+                      f"--set settings are under their own labels: {', '.join(others)} (e.g. `bench table "
+                      f"{grid.name} --profile {others[0]}`)", file=sys.stderr)
     return 0
+
+
+def override_labels(results_dir, profile: str) -> list[str]:
+    """The ``<profile>-<hash>`` labels with records under ``results_dir``: the same profile under --set."""
+    from pathlib import Path
+
+    runs = Path(results_dir) / "runs"
+    return sorted(p.name for p in runs.glob(f"{profile}-*") if p.is_dir())

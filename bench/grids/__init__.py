@@ -6,12 +6,15 @@ and the paper table it mirrors.  ``bench sweep NAME`` expands a grid into runs a
 renders it from records.  Rows whose method (or columns whose task) is not registered stay in the grid and
 are shown as missing: they are never filled.
 
-The paper's own numbers for every grid are data in ``results/paper/<grid>.csv`` (transcriptions, not
-measurements); row method names and task names there match the grids here.
+The paper's own numbers for every grid of the paper are data in ``results/paper/<grid>.csv``
+(transcriptions, not measurements); row method names and task names there match the grids here.
 
 The paper's grids are registered here, in the paper's order.  A grid of your own is one more file in this
 package (``bench/grids/<name>.py``, found by name like every plugin) that registers a ``Grid``; it can reuse
-this module's rows and column groups, e.g. Table 1's rows plus a row for a new method.
+this module's rows and column groups, e.g. Table 1's rows plus a row for a new method
+(``t1 = GRIDS.get("table1")``, then ``Grid(name="mine", caption=..., rows=(*t1.rows, Row("my-method", "Mine",
+("SD 1.5",))), groups=t1.groups, info_columns=t1.info_columns)``); without ``paper_table`` it is a table of
+one's own, with no paper numbers to compare.
 """
 from __future__ import annotations
 
@@ -55,12 +58,13 @@ class Group:
 @dataclass(frozen=True)
 class Grid:
     name: str
-    #: The paper table it mirrors ("Table 1", appendix "Table A", ...) and that table's LaTeX label.
-    paper_table: str
-    paper_label: str
     caption: str
     rows: tuple[Row, ...]
     groups: tuple[Group, ...]
+    #: The paper table it mirrors ("Table 1", appendix "Table A", ...) and that table's LaTeX label; empty for
+    #: a table of one's own, which then has no paper numbers (``results/paper/<name>.csv``) to be compared with.
+    paper_table: str = ""
+    paper_label: str = ""
     #: Headers of the descriptive columns between the row label and the scores (e.g. "Backbone").
     info_columns: tuple[str, ...] = ()
     #: Header of the row-label column.
@@ -81,6 +85,19 @@ class Grid:
             if len(row.info) != len(self.info_columns):
                 raise ValueError(f"grid {self.name}: row {row.method} has {len(row.info)} info cells, "
                                  f"expected {len(self.info_columns)}")
+
+    @property
+    def in_paper(self) -> bool:
+        return bool(self.paper_table)
+
+    @property
+    def source(self) -> str:
+        """What the grid mirrors, for titles: "Table 1 of the paper", or that it is one's own."""
+        return f"{self.paper_table} of the paper" if self.in_paper else "a table of its own, not in the paper"
+
+    @property
+    def title(self) -> str:
+        return f"{self.name} ({self.paper_table})" if self.in_paper else f"{self.name} (not in the paper)"
 
     @property
     def methods(self) -> tuple[str, ...]:
