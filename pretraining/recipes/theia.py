@@ -110,8 +110,8 @@ class TheiaRecipe(RecipeConfig):
     batch: int = 64
     lr: float = 1e-3
     requires: ClassVar[tuple[str, ...]] = tuple(TEACHERS.values())
-    description: ClassVar[str] = ("theia-small: Theia distillation of clip-small, dinov2-small and vc1-small (frozen) "
-                                  "into a DeiT-style ViTModel 64 px / patch 8, width 128, 4 layers: spatial tokens -> "
+    description: ClassVar[str] = ("theia-small: Theia distillation of dinov2-small and sd15-small's VAE latents "
+                                  "(frozen) into a DeiT-style ViTModel 64 px / patch 8, width 128, 4 layers: spatial tokens -> "
                                   "one MLP translator per teacher, (1 - cosine) + smooth-L1 on per-channel standardised "
                                   "teacher tokens.")
 
