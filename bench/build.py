@@ -120,8 +120,9 @@ def _method_says(meth: Method):
     try:
         yield
     except UserError as e:
-        raise UserError(f"method {meth.name!r} (registered in {METHODS.module_of(meth.name)}): {e.problem}",
-                        e.fix) from None
+        module = METHODS.module_of(meth.name)  # "?" for a pairing made on the command line (--cond/--encoder)
+        where = f" (registered in {module})" if module != "?" else ""
+        raise UserError(f"method {meth.name!r}{where}: {e.problem}", e.fix) from None
 
 
 def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tiny",
@@ -147,7 +148,10 @@ def resolve_run(task: str, method: str, seed: int, profile: str | Profile = "tin
                         "with seeded random weights", "drop it, or use a profile that loads weights "
                         "(--profile small or paper)")
     with _method_says(meth):  # the method's own names and options: errors name the file that wrote them
-        enc = override(profile_encoder(meth.encoder, prof), meth.encoder_options, "encoder.")
+        ENCODERS.get(meth.encoder)
+    enc = profile_encoder(meth.encoder, prof)  # the profile's settings: its own errors
+    with _method_says(meth):
+        enc = override(enc, meth.encoder_options, "encoder.")
     enc = override(enc, sections["encoder"], "encoder.")
     enc.validate()
     cond = None

@@ -21,6 +21,10 @@ from bench.io import first_line
 T = TypeVar("T")
 
 
+class RegistrationError(UserError):
+    """An entry the registry refuses (a name another module took, a hook its class lacks): it names the module."""
+
+
 class Registry(Generic[T]):
     def __init__(self, kind: str, package: str, cli_hint: str = ""):
         self.kind = kind
@@ -31,6 +35,8 @@ class Registry(Generic[T]):
         self._modules: dict[str, str] = {}
         self._unlisted: set[str] = set()
         self._discovered = False
+        #: The plugin module being imported by discovery (a helper it calls may do the registering).
+        self._importing = ""
 
     def register(self, entry: T, listed: bool = True) -> T:
         """Register a config instance under ``entry.name``; returns it so modules can keep a handle.
@@ -41,15 +47,15 @@ class Registry(Generic[T]):
         if not dataclasses.is_dataclass(entry) or isinstance(entry, type):
             raise TypeError(f"{self.kind} entries are dataclass instances, got {entry!r}")
         name = getattr(entry, "name")
-        module = sys._getframe(1).f_globals.get("__name__", "?")
+        module = self._importing or sys._getframe(1).f_globals.get("__name__", "?")
         if name in self._entries and self._entries[name] != entry:
-            first = self._modules[name]
+            first = self._modules.get(name, "?")
             where = f"by {first} and by {module}" if first != module else f"twice by {module}"
-            raise UserError(f"{self.kind} {name!r} is registered {where}, with different configs",
-                            f"give the new one another name (`bench list {self.kind}s` shows the names taken)")
+            raise RegistrationError(f"{self.kind} {name!r} is registered {where}, with different configs",
+                                    f"give the new one another name ({self.cli_hint or 'the names taken'})")
         gaps = contract_gaps(entry)
         if gaps:  # found when the plugin is imported, not when a run reaches the hook
-            raise UserError(f"{self.kind} {name!r} ({type(entry).__name__} in {module}) defines no "
+            raise RegistrationError(f"{self.kind} {name!r} ({type(entry).__name__} in {module}) defines no "
                             f"{' or '.join(gaps)}", f"add {'them' if len(gaps) > 1 else 'it'} to the class (the "
                             f"base class's docstrings say what each returns; README: Extending)")
         self._entries[name] = entry
@@ -71,9 +77,10 @@ class Registry(Generic[T]):
     def _import_plugin(self, name: str) -> None:
         """A plugin file that fails to import is one error naming it and where it failed (a new file being
         written is the usual cause), not a traceback from inside the registry; discovery is retried next time."""
+        self._importing = name
         try:
             importlib.import_module(name)
-        except UserError:  # the registry's own refusals (a name taken, a hook missing) name the file and fix
+        except RegistrationError:  # the registry's own refusals (a name taken, a hook missing) name file and fix
             self._discovered = False
             raise
         except Exception as e:  # noqa: BLE001 - any error in user plugin code
@@ -85,6 +92,8 @@ class Registry(Generic[T]):
             raise UserError(f"{self.kind} plugin {name} failed to import: {type(e).__name__}: {what}{where}",
                             f"fix that file, or rename it with a leading '_' to leave it out of `{self.kind}` "
                             "discovery") from e
+        finally:
+            self._importing = ""
 
     def get(self, name: str) -> T:
         self._discover()

@@ -115,7 +115,8 @@ class EncoderConfig:
         if cls.build is not EncoderConfig.build:
             return []
         gaps = ["wrap"] if cls.wrap is EncoderConfig.wrap else []
-        if cls.build_tiny is EncoderConfig.build_tiny and cls.pick_weights is EncoderConfig.pick_weights:
+        builders = ("build_tiny", "build_random_full", "load_full", "pick_weights")  # one is enough (a full-only one)
+        if all(getattr(cls, b) is getattr(EncoderConfig, b) for b in builders):
             gaps.append("build_tiny")
         return gaps
 

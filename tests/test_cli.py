@@ -198,3 +198,4 @@ def test_quiet_before_the_command_is_the_commands_own_quiet(tmp_path):
     before, after = bench("--quiet", *table), bench(*table, "--quiet")
     assert before.returncode == after.returncode == 0, before.stderr
     assert before.stdout == after.stdout and before.stdout.startswith("wrote ")
+

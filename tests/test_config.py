@@ -252,3 +252,9 @@ def test_a_methods_own_bad_names_and_options_name_the_method_and_its_file(monkey
     with pytest.raises(UserError) as e:
         resolve_run("hammer", "text-simple", 0, "tiny", {"condition.promt": "x"}, check_weights=False)
     assert e.value.problem.startswith("unknown setting 'condition.promt'")
+    with pytest.raises(UserError) as e:  # the profile's own encoder settings are the profile's, not the method's
+        resolve_run("hammer", "scr", 0, "tiny", {"profile.encoder_settings": {"sd15": {"bogus": 1}}}, check_weights=False)
+    assert not e.value.problem.startswith("method"), e.value.problem
+    with pytest.raises(UserError) as e:  # a pairing made on the command line (--cond) is the user's own typo
+        resolve_run("hammer", "sd15+text-simpel", 0, check_weights=False)
+    assert e.value.problem.startswith("unknown condition 'text-simpel'") and "?" not in e.value.problem

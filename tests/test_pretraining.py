@@ -445,10 +445,10 @@ def test_probing_a_subset_never_overwrites_the_full_table():
     from bench.commands.probe import output_folder
 
     full = REPO_ROOT / "results" / "probe"
-    assert output_folder("all", None) == full
-    assert output_folder("theia", None) == full / "theia"
-    assert output_folder("clip,siglip", None) == full / "clip+siglip"
-    assert str(output_folder("clip", "/tmp/x")) == "/tmp/x"
+    assert output_folder(["all"], None) == full
+    assert output_folder(["theia"], None) == full / "theia"
+    assert output_folder(["clip", "siglip"], None) == full / "clip+siglip"
+    assert str(output_folder(["clip"], "/tmp/x")) == "/tmp/x"
 
 
 def test_pretrain_command_writes_weights_card_and_curve(tmp_path, monkeypatch):

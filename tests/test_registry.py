@@ -74,12 +74,15 @@ def test_register_rejects_conflicting_duplicates():
 def test_a_name_taken_by_another_plugin_names_both_files_and_not_the_rename_fix(tmp_path, monkeypatch):
     """A new file registering a shipped name: both modules named, and the fix is another name, not the
     import-error fix of renaming a file with '_' (which would drop the shipped file's entries)."""
-    entry = "import dataclasses\nfrom {pkg} import REG\n@dataclasses.dataclass(frozen=True)\nclass T:\n" \
+    entry = "import dataclasses\nfrom {pkg} import REG, add\n@dataclasses.dataclass(frozen=True)\nclass T:\n" \
             "    name: str\n    size: int = {size}\nREG.register(T('scr'))\n"
     package = _plugin_package(tmp_path, monkeypatch, {})
-    (tmp_path / package / "__init__.py").write_text("from bench.registry import Registry\nREG = Registry('method', __name__)\n")
+    (tmp_path / package / "__init__.py").write_text(
+        "from bench.registry import Registry\nREG = Registry('method', __name__, 'list them with `bench list methods`')\n"
+        "def add(entry):  # a shared helper that registers: the plugin importing it is still the one named\n"
+        "    REG.register(entry)\n")
     (tmp_path / package / "a_shipped.py").write_text(entry.format(pkg=package, size=1))
-    (tmp_path / package / "mine.py").write_text(entry.format(pkg=package, size=2))
+    (tmp_path / package / "mine.py").write_text(entry.format(pkg=package, size=2).replace("REG.register(", "add("))
     import importlib
 
     reg = importlib.import_module(package).REG
@@ -87,7 +90,7 @@ def test_a_name_taken_by_another_plugin_names_both_files_and_not_the_rename_fix(
         reg.names()
     assert e.value.problem == ("method 'scr' is registered by myplugins.a_shipped and by myplugins.mine, "
                                "with different configs")
-    assert "another name" in e.value.fix and "'_'" not in e.value.fix
+    assert e.value.fix == "give the new one another name (list them with `bench list methods`)"
 
 
 def test_an_entry_missing_a_hook_is_refused_when_registered_not_when_a_run_calls_it():
@@ -125,6 +128,16 @@ def test_an_entry_missing_a_hook_is_refused_when_registered_not_when_a_run_calls
         reg.register(Nothing(name="nothing"))
     assert e.value.problem.endswith("defines no wrap or build_tiny")
     assert reg.register(OwnBuild(name="own")).name == "own"
+
+    @dataclasses.dataclass(frozen=True)
+    class FullOnly(EncoderConfig):  # real weights only (no tiny stand-in): runs under the small and paper profiles
+        def load_full(self):
+            return None, "disk"
+
+        def wrap(self, parts, weights_id):
+            return None
+
+    assert reg.register(FullOnly(name="full-only")).name == "full-only"
 
 
 def test_every_registered_entry_defines_its_hooks():

@@ -379,6 +379,10 @@ def test_a_grid_of_ones_own_renders_as_its_own_and_is_not_compared_with_the_pape
     assert cli.main(["table", "mine", "--compare", "paper", "--results-dir", str(tmp_path)]) == 2
     assert not (tmp_path / "tables").exists()  # refused before any table is written
     assert cli.main(["table", "mine", "--results-dir", str(tmp_path)]) == 0
+    # `all` compares the paper's grids and leaves one's own uncompared rather than refusing them all
+    assert cli.main(["table", "table2", "all", "--compare", "paper", "--results-dir", str(tmp_path), "--quiet"]) == 0
+    assert (tmp_path / "tables" / "tiny" / "table2-vs-paper.md").exists()
+    assert not (tmp_path / "tables" / "tiny" / "mine-vs-paper.md").exists()
     assert (tmp_path / "tables" / "tiny" / "mine.md").read_text().startswith("**mine** (a table of its own")
 
 

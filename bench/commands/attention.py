@@ -35,10 +35,10 @@ def add_parser(sub):
 
 
 def _ints(text: str | None, flag: str):
-    if not text:
+    if text is None:
         return None
     try:
-        values = [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in name_list(text, flag, "token", "3,11")]
     except ValueError as e:
         raise UserError(f"bad {flag} {text!r}", f"give comma-separated integers, e.g. {flag} 3,11") from e
     if not values or min(values) < 1:

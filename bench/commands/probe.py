@@ -66,15 +66,15 @@ def with_weights(prof, given: list[str], rows, out):
     return dataclasses.replace(prof, encoder_settings=settings), dict(sorted(paths.items()))
 
 
-def output_folder(rows: str, out: str | None):
+def output_folder(rows: list[str], out: str | None):
     """``--out``, else results/probe for every row and results/probe/<rows> for a subset, so that probing a
-    few rows never overwrites the full committed table."""
+    few rows never overwrites the full committed table; ``rows`` as ``name_list`` read them (stripped)."""
     from pathlib import Path
 
     from bench.provenance import REPO_ROOT
 
     default = REPO_ROOT / "results" / "probe"
-    return Path(out) if out else default if rows == "all" else default / rows.replace(",", "+")
+    return Path(out) if out else default if rows == ["all"] else default / "+".join(rows)
 
 
 def run(args) -> int:
@@ -119,7 +119,8 @@ def run(args) -> int:
     groups = {"all": probe.sd_rows() + probe.backbone_rows(), "backbones": probe.sd_rows()[:3] + probe.backbone_rows(),
               "sd": probe.sd_rows()}
     rows = []
-    for item in name_list(args.rows, "--rows", "row", "sd,clip"):
+    asked = name_list(args.rows, "--rows", "row", "sd,clip")
+    for item in asked:
         picked = groups.get(item) or [r for r in probe.backbone_rows() if r.encoder == item]
         if not picked:
             names = ", ".join(sorted({r.encoder for r in probe.backbone_rows()}))
@@ -139,7 +140,7 @@ def run(args) -> int:
                             f"{prof.name!r} needs weights this project cannot make)")
     from bench.io import check_writable_dir
 
-    out = check_writable_dir(output_folder(args.rows, args.out), "--out")
+    out = check_writable_dir(output_folder(asked, args.out), "--out")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True))
     summary = probe.summarise(results, tasks)

@@ -56,19 +56,20 @@ def run(args) -> int:
     check_writable_dir(args.results_dir, "--results-dir")  # the tables are written under it
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     formats = FORMATS if fmt == "all" else (fmt,)
-    if args.compare:
+    if args.compare:  # before any table is written; `all` compares the paper's grids and skips one's own
         from bench.table_compare import check_comparable
 
-        for grid in resolve(args.tables):  # before any table is written
+        for grid in resolve([n for n in args.tables if n != "all"]):
             check_comparable(grid)
     for grid in resolve(args.tables):
         table = build_table(grid, args.results_dir, profile)
-        paths = write_outputs(table, formats, args.results_dir, compare=args.compare, figure=fmt == "all")
+        compare = args.compare if grid.in_paper else None
+        paths = write_outputs(table, formats, args.results_dir, compare=compare, figure=fmt == "all")
         if not args.quiet:
             print(RENDERERS["markdown" if fmt == "all" else fmt](table))
             if has_paired(table):
                 print(paired_markdown(table))
-            if args.compare:
+            if compare:
                 print(compare_markdown(table))
         print("wrote " + ", ".join(str(p) for p in paths))
         if table.seeds_range()[1] == 0:  # records made with --set live under their own label

@@ -131,7 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="compare with the committed CSVs, write nothing")
     args = ap.parse_args(argv)
     text = Path(args.paper).read_text()
-    files = {f"{g.name}.csv": to_csv(score_rows(g, text), FIELDS) for g in GRIDS if g.kind == "score"}
+    files = {f"{g.name}.csv": to_csv(score_rows(g, text), FIELDS) for g in GRIDS if g.kind == "score" and g.in_paper}
     files["params.csv"] = to_csv(param_rows(text), PARAM_FIELDS)
     differ = []
     for name, content in files.items():
