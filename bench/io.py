@@ -68,13 +68,13 @@ def set_aside(path: str | Path, reason: str, why: str = "") -> Path:
     return target
 
 
-def require_path(path: str | Path, what: str) -> Path:
+def require_path(path: str | Path, what: str, fix: str = "") -> Path:
     """``path`` as given, refusing an empty one: Path("") is the working folder, so an empty flag would
-    write there unasked."""
+    write there (or read a default) unasked.  ``fix`` says what to give instead (default: a folder path)."""
     from bench.errors import UserError
 
     if not str(path).strip():
-        raise UserError(f"{what} is empty", f"give {what} a folder path")
+        raise UserError(f"{what} is empty", fix or f"give {what} a folder path")
     return Path(path)
 
 

@@ -252,6 +252,12 @@ def misplacement(record: dict[str, Any], path: Path, label_root: Path) -> str:
     return f"says {', '.join(wrong)}" if wrong else ""
 
 
+def record_labels(results_dir: str | Path) -> list[str]:
+    """The profile labels with a folder of records under ``<results>/runs/`` (``tiny``, ``small-1a2b3c4d``, ...)."""
+    runs = Path(results_dir) / "runs"
+    return sorted(p.name for p in runs.iterdir() if p.is_dir()) if runs.is_dir() else []
+
+
 def check_profile_label(results_dir: str | Path, label: str) -> str:
     """``label`` if it is a profile or has records under ``<results>/runs/`` (override labels such as
     ``tiny-1a2b3c4d`` exist only there); else UserError listing the labels that do."""
@@ -261,5 +267,5 @@ def check_profile_label(results_dir: str | Path, label: str) -> str:
     runs = Path(results_dir) / "runs"
     if label in PROFILES or (re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", label) and (runs / label).is_dir()):
         return label  # a label is one folder name: "", "tiny/metaworld" or ".." would mix or escape profiles
-    have = sorted({*PROFILES, *(p.name for p in runs.iterdir() if p.is_dir())} if runs.is_dir() else PROFILES)
+    have = sorted({*PROFILES, *record_labels(results_dir)})
     raise unknown_name("profile", label, have, hint=f"labels with records are the folders of {runs}")

@@ -56,8 +56,8 @@ class Registry(Generic[T]):
         gaps = contract_gaps(entry)
         if gaps:  # found when the plugin is imported, not when a run reaches the hook
             raise RegistrationError(f"{self.kind} {name!r} ({type(entry).__name__} in {module}) defines no "
-                            f"{' or '.join(gaps)}", f"add {'them' if len(gaps) > 1 else 'it'} to the class (the "
-                            f"base class's docstrings say what each returns; README: Extending)")
+                                    f"{' or '.join(gaps)}", f"add {'them' if len(gaps) > 1 else 'it'} to the class "
+                                    "(the base class's docstrings say what each returns; README: Extending)")
         self._entries[name] = entry
         self._modules.setdefault(name, module)
         if not listed:

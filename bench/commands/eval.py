@@ -124,10 +124,12 @@ def run(args) -> int:
             raise UserError(f"bad {flag} {value}", f"give {flag} {least} or more")
     if args.episodes:
         _check_video(args.video, args.episodes, given=True)
-    for flag, value in (("--run", args.run), ("--results-dir", args.results_dir)):
-        if value is not None and not str(value).strip():  # Path("") is the working folder
-            raise UserError(f"{flag} is empty", "give a record (.json) or checkpoint (.pt) path" if flag == "--run"
-                            else "give --results-dir a folder, or leave it out (videos go beside the record)")
+    from bench.io import require_path
+
+    require_path(args.run, "--run", "give a record (.json) or checkpoint (.pt) path")
+    if args.results_dir is not None:
+        require_path(args.results_dir, "--results-dir", "give --results-dir a folder, or leave it out (videos go "
+                     "beside the record)")
     _refuse_multitask(args.run)
     out_dir = Path(args.results_dir or Path(args.run).parent) / "videos"
     if args.video:

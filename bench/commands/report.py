@@ -15,12 +15,12 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from bench.errors import UserError
+    from bench.io import require_path
     from bench.records import check_profile_label
     from bench.report import build_report
 
-    if args.out is not None and not args.out.strip():  # "" would fall back to the default page unasked
-        raise UserError("--out is empty", "give --out a path ending in .html, or leave --out out")
+    if args.out is not None:  # "" would fall back to the default page unasked
+        require_path(args.out, "--out", "give --out a path ending in .html, or leave --out out")
     profile = check_profile_label(args.results_dir, args.profile)  # a profile, or an override label with records
     if args.out:
         from bench.io import check_writable_file

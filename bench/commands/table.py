@@ -46,7 +46,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from bench.io import check_writable_dir
-    from bench.records import check_profile_label
+    from bench.records import check_profile_label, record_labels
 
     if not (Path(args.results_dir) / "runs").is_dir():  # a misspelled folder would render an empty table, exit 0
         raise UserError(f"no results folder {str(args.results_dir)!r}" if not Path(args.results_dir).is_dir()
@@ -73,17 +73,9 @@ def run(args) -> int:
                 print(compare_markdown(table))
         print("wrote " + ", ".join(str(p) for p in paths))
         if table.seeds_range()[1] == 0:  # records made with --set live under their own label
-            others = override_labels(args.results_dir, profile)
+            others = [label for label in record_labels(args.results_dir) if label.startswith(f"{profile}-")]
             if others:
                 print(f"note: no records of {grid.name} under profile {profile!r}; runs made with result-changing "
                       f"--set settings are under their own labels: {', '.join(others)} (e.g. `bench table "
                       f"{grid.name} --profile {others[0]}`)", file=sys.stderr)
     return 0
-
-
-def override_labels(results_dir, profile: str) -> list[str]:
-    """The ``<profile>-<hash>`` labels with records under ``results_dir``: the same profile under --set."""
-    from pathlib import Path
-
-    runs = Path(results_dir) / "runs"
-    return sorted(p.name for p in runs.glob(f"{profile}-*") if p.is_dir())
