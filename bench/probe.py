@@ -151,15 +151,17 @@ def target_columns(task: str):
         env.close()
 
 
-def probe_frames(task: str, size: int = 64) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Frames and state targets (``target_columns``) of the probe's train (evenly spaced subsample), val and
-    test splits."""
+def probe_frames(task: str, size: int = 64, train_frames: int | None = SPLIT_FRAMES["train"]
+                 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Frames and state targets (``target_columns``) of the probe's train (``train_frames`` evenly spaced over
+    the recipes' split, None: all of it, about 1,100-1,250 a task), val and test splits."""
     from pretraining.corpus import load_task_corpus
 
     c = load_task_corpus(task, size)
     kind, cols = target_columns(task)
     target = c.obs[:, cols] if kind == "obs" else c.states[:, 1:1 + cols]
-    idx = {k: _spaced(c.split(k), n) for k, n in SPLIT_FRAMES.items()}
+    counts = {**SPLIT_FRAMES, "train": train_frames if train_frames is not None else len(c.frames)}
+    idx = {k: _spaced(c.split(k), n) for k, n in counts.items()}
     return {k: c.frames[v] for k, v in idx.items()}, {k: target[v].astype(np.float64) for k, v in idx.items()}
 
 
@@ -190,15 +192,16 @@ def raw_pixel_features(frames: np.ndarray, side: int = 16) -> np.ndarray:
     return F.interpolate(x, size=(side, side), mode="area").flatten(1).numpy()
 
 
-def run_probes(rows: list[ProbeRow], tasks: list[str], profile, seeds=(0, 1), progress=print) -> list[dict]:
+def run_probes(rows: list[ProbeRow], tasks: list[str], profile, seeds=(0, 1), progress=print,
+               train_frames: int | None = SPLIT_FRAMES["train"]) -> list[dict]:
     """One dict per (row, task, seed of the random twin): R^2 and the chosen alpha."""
-    data = {t: probe_frames(t, profile.image_size) for t in tasks}
+    data = {t: probe_frames(t, profile.image_size, train_frames) for t in tasks}
     results = []
     for t in tasks:
         frames, targets = data[t]
         feats = {k: raw_pixel_features(v) for k, v in frames.items()}
         results.append({"row": "raw pixels 16x16", "family": "pixels", "task": t, "seed": 0,
-                        **probe_scores(feats, targets)})
+                        "train_frames": len(frames["train"]), **probe_scores(feats, targets)})
     for row in rows:
         for seed in (seeds if row.randomize else seeds[:1]):
             enc = build_row_encoder(row, profile, seed)
@@ -206,7 +209,8 @@ def run_probes(rows: list[ProbeRow], tasks: list[str], profile, seeds=(0, 1), pr
                 frames, targets = data[t]
                 feats = {k: row_features(enc, v) for k, v in frames.items()}
                 results.append({"row": row.label, "family": row.family, "task": t, "seed": seed,
-                                "dims": int(feats["train"].shape[1]), **probe_scores(feats, targets)})
+                                "dims": int(feats["train"].shape[1]), "train_frames": len(frames["train"]),
+                                **probe_scores(feats, targets)})
             progress(f"probe {row.label} (seed {seed}): mean R^2 "
                      f"{np.mean([r['r2'] for r in results if r['row'] == row.label and r['seed'] == seed]):.3f}")
             del enc

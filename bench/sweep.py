@@ -517,7 +517,7 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     # A profile's own torch_threads wins over the share of the cores (bench.runner.torch_threads).
     threads = sorted({cfg.profile.torch_threads or threads_per_job(jobs) for cfg in configs}) or [threads_per_job(jobs)]
     log(f"sweep {', '.join(names)}: {len(p.runs)} to run, {len(p.skipped)} with records, launcher {launcher}"
-        + (f", {min(jobs, max(1, len(local_groups(p.runs))))} jobs x {'/'.join(map(str, threads))} "
+        + (f", {_count(min(jobs, max(1, len(local_groups(p.runs)))), 'job')} x {'/'.join(map(str, threads))} "
            f"thread{'s' if threads != [1] else ''}" if launcher == "local" else ""))
     for gap in p.unavailable + p.invalid:  # said now, not only in the summary hours later
         log(f"  not run: {gap}")
@@ -535,6 +535,10 @@ def sweep(tables: Sequence[str | Grid], launcher: str = "local", profile: str = 
     outcomes = sorted(skipped + done, key=lambda o: order[o.spec.key])
     return Summary(names, launcher, profile, seeds, tuple(outcomes), p.unavailable, time.time() - t0, p.invalid,
                    labels=labels)
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _labels(specs: Sequence[RunSpec]) -> tuple[str, ...]:

@@ -173,6 +173,7 @@ def test_a_results_dir_under_a_dangling_symlink_is_refused_before_any_work(tmp_p
     ["probe", "--rows", "clip,vc1,dinov2-base,siglip,sd-vae,theia", "--seeds", "0,1,2", "--out", "results/probe/twins"],
     ["probe", "--task", "reacher-easy", "--task", "pen,relocate", "--rows", "siglip", "--seeds", "0",
      "--out", "/tmp/a dir", "--weights", "siglip=/tmp/w x/siglip-small"],
+    ["probe", "--rows", "backbones", "--train-frames", "all", "--out", "results/probe/train-all"],
 ])
 def test_probe_caption_names_the_command_that_regenerates_it(argv):
     """The "Regenerate:" command in a probe table's caption parses back to the arguments that made it (a table

@@ -3,7 +3,9 @@ its loss on tiny data and writes what the real loaders read, shipped weights loa
 and the probe recovers a known linear map."""
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import json
 import shutil
 
@@ -510,6 +512,33 @@ def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, mon
     caption = (tmp_path / "changed" / "probe.md").read_text().splitlines()[0]
     assert caption.endswith(f"Regenerate: `bench probe --task reacher-easy --rows siglip --seeds 0 --out "
                             f"{tmp_path / 'changed'} --weights siglip={changed}`.")
+
+
+def test_probe_train_frames_picks_how_many_training_frames_fit_the_probe(small_plan, tmp_path, monkeypatch, capsys):
+    """`--train-frames N` fits each probe on N frames evenly spaced over the recipes' split, `all` on every one;
+    the count is in each CSV row, probe.json and the caption's regenerate line; a bad count is refused first."""
+    from bench.cli import main
+    from bench.probe import probe_frames
+    from pretraining.corpus import load_task_corpus
+
+    monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})
+    whole = len(load_task_corpus("reacher-easy", 64).split("train"))
+    assert len(probe_frames("reacher-easy", 64, None)[0]["train"]) == whole > 40
+    frames, targets = probe_frames("reacher-easy", 64, 40)
+    assert len(frames["train"]) == len(targets["train"]) == 40
+    base = ["probe", "--rows", "siglip", "--task", "reacher-easy", "--seeds", "0"]
+    for given, count in (("40", 40), ("all", whole)):
+        out = tmp_path / given
+        assert main([*base, "--train-frames", given, "--out", str(out)]) == 0
+        rows = list(csv.DictReader(io.StringIO((out / "probe.csv").read_text())))
+        assert {int(r["train_frames"]) for r in rows} == {count}
+        assert json.loads((out / "probe.json").read_text())["train_frames"] == (count if given != "all" else "all")
+        assert f"--train-frames {given} --out" in (out / "probe.md").read_text().splitlines()[0]
+    capsys.readouterr()
+    for bad in ("0", "ten", "5", ""):
+        assert main([*base, "--train-frames", bad, "--out", str(tmp_path / "bad")]) == 2
+        assert "bad --train-frames" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_a_checkpoint_folder_resolves_to_its_one_checkpoint_and_missing_weights_name_the_recipe(tmp_path):

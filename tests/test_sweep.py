@@ -144,6 +144,8 @@ def test_local_launcher_runs_records_failures_and_skips_on_rerun(tmp_path, env):
     s3 = sw.sweep([GRID], "local", seeds=(0, 1), jobs=1, results_dir=tmp_path, run_fn=fake_run, log=lines.append,
                   overrides=ov)
     assert s3.ok and [o.spec.key for o in s3.by_status("done")] == ["hammer/scr/seed1"]
+    assert any("launcher local, 1 job x " in line for line in lines)  # one job, not "1 jobs"
+    assert any("launcher local, 2 jobs x " in line for line in lines)
     # Without the override these are other runs (the profile's own): none of them is skipped.
     plain = sw.plan([GRID], "tiny", (0, 1), tmp_path)
     assert len(plain.runs) == 8 and not plain.skipped

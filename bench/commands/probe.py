@@ -5,7 +5,7 @@ bench/probe.py for the protocol.
 """
 from __future__ import annotations
 
-DEFAULTS = {"profile": "small", "rows": "all", "seeds": "0,1"}
+DEFAULTS = {"profile": "small", "rows": "all", "seeds": "0,1", "train_frames": "300"}
 
 
 def add_parser(sub):
@@ -16,6 +16,9 @@ def add_parser(sub):
     p.add_argument("--rows", default=DEFAULTS["rows"], help="all | backbones | sd (SD per layer and timestep) | encoder names "
                    "(their pretrained and random rows), comma-separated")
     p.add_argument("--seeds", default=DEFAULTS["seeds"], help=f"seeds of the random twins (default {DEFAULTS['seeds']})")
+    p.add_argument("--train-frames", default=DEFAULTS["train_frames"], metavar="N|all",
+                   help="probe training frames per task, evenly spaced over the recipes' split, or all of it (about "
+                        f"1,100-1,250 a task) (default {DEFAULTS['train_frames']})")
     p.add_argument("--out", default=None,
                    help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
     p.add_argument("--weights", action="append", default=[], metavar="ENCODER=PATH",
@@ -32,10 +35,23 @@ def regenerate_command(args) -> str:
 
     parts = ["bench", "probe"]
     given = (("profile", [args.profile]), ("task", args.task or []), ("rows", [args.rows]), ("seeds", [args.seeds]),
-             ("out", [args.out]), ("weights", args.weights))
+             ("train_frames", [args.train_frames]), ("out", [args.out]), ("weights", args.weights))
     for flag, values in given:
-        parts += [a for v in values if v is not None and v != DEFAULTS.get(flag) for a in (f"--{flag}", v)]
+        parts += [a for v in values if v is not None and v != DEFAULTS.get(flag)
+                  for a in (f"--{flag.replace('_', '-')}", v)]
     return " ".join(shlex.quote(p) for p in parts)
+
+
+def parse_train_frames(text: str) -> int | None:
+    """``--train-frames``: a count of at least 10, or "all" (None)."""
+    from bench.errors import UserError
+
+    value = text.strip().lower()
+    if value == "all":
+        return None
+    if not value.isdigit() or int(value) < 10:
+        raise UserError(f"bad --train-frames {text!r}", "give a count of 10 or more, e.g. 300, or all")
+    return int(value)
 
 
 def with_weights(prof, given: list[str], rows, out):
@@ -127,6 +143,7 @@ def run(args) -> int:
             raise UserError(f"unknown --rows {item!r}", f"use all, backbones, sd or encoder names ({names}), "
                             "comma-separated")
         rows += [r for r in picked if r not in rows]
+    train_frames = parse_train_frames(args.train_frames)
     from bench.build import profile_encoder
 
     prof, given = with_weights(prof, args.weights, rows, args.out)
@@ -142,10 +159,12 @@ def run(args) -> int:
 
     out = check_writable_dir(output_folder(asked, args.out), "--out")
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True))
+    results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True),
+                               train_frames=train_frames)
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "r2", "val_r2", "alpha"])
+    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2",
+                                            "alpha"])
     w.writeheader()
     for r in results:
         w.writerow({k: r.get(k, "") for k in w.fieldnames})
@@ -157,14 +176,17 @@ def run(args) -> int:
             win_lines.append(f"- {a} beats {b} on {k} of {n} tasks{probe.seed_spread(results, b)}")
     caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
-               f"never the paper's models); random twins averaged over seeds {','.join(map(str, seeds))}. "
+               f"never the paper's models); {train_frames or 'all the'} training frames a task"
+               + ("" if train_frames else " (about 1,100-1,250)")
+               + f"; random twins averaged over seeds {','.join(map(str, seeds))}. "
                + (f"Weights given: {', '.join(sorted(args.weights))}. " if args.weights else "")
                + f"Regenerate: `{regenerate_command(args)}`.")
     write_text(out / "probe.md", probe.markdown(summary, tasks, caption) + "\n" + "\n".join(win_lines) + "\n")
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
-    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "summary": summary,
+    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "train_frames": train_frames or "all",
+                                    "summary": summary,
                                     "weights": given,
                                     "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
                                     "protocol": probe.__doc__})
