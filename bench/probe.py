@@ -232,6 +232,18 @@ def wins(summary: dict, trained: str, twin: str) -> tuple[int, int]:
     return sum(a[t] > b[t] for t in common), len(common)
 
 
+def wins_over_every_seed(results: list[dict], trained: str, twin: str) -> tuple[int, int]:
+    """Tasks on which ``trained`` beats every seed of ``twin`` (not only their mean), out of the tasks both have:
+    a win that no random initialisation reaches."""
+    mine = {r["task"]: r["r2"] for r in results if r["row"] == trained}
+    best: dict[str, float] = {}
+    for r in results:
+        if r["row"] == twin:
+            best[r["task"]] = max(best.get(r["task"], -np.inf), r["r2"])
+    common = [t for t in mine if t in best]
+    return sum(mine[t] > best[t] for t in common), len(common)
+
+
 def seed_spread(results: list[dict], row: str) -> str:
     """" (its seeds' mean R^2: a to b)" for a row probed under several twin seeds, else "": how far apart two
     random initialisations of one architecture land, the noise floor of a pretrained-vs-twin difference."""

@@ -443,6 +443,16 @@ def test_seed_spread_names_the_twin_seeds_range():
     assert seed_spread(results[:2], "twin") == ""  # one seed: no spread to show
 
 
+def test_a_win_over_every_twin_seed_is_counted_apart_from_a_win_over_their_mean():
+    from bench.probe import summarise, wins, wins_over_every_seed
+
+    results = [{"row": "twin", "seed": s, "task": t, "r2": v}
+               for s, vals in ((0, (0.2, 0.4, 0.1)), (1, (0.5, 0.5, 0.2))) for t, v in zip("abc", vals)]
+    results += [{"row": "trained", "seed": 0, "task": t, "r2": v} for t, v in zip("abc", (0.4, 0.6, 0.16))]
+    assert wins(summarise(results, list("abc")), "trained", "twin") == (3, 3)  # over the mean: a 0.35, c 0.15
+    assert wins_over_every_seed(results, "trained", "twin") == (1, 3)  # only b is over seed 1 as well
+
+
 def test_probing_a_subset_never_overwrites_the_full_table():
     from bench.commands.probe import output_folder
 

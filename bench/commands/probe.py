@@ -173,7 +173,10 @@ def run(args) -> int:
     for a, b in probe.PAIRS + [("SD 1.5 small (d+m, t=0)", "SD 1.5 small, random U-Net (trained VAE)")]:
         if a in summary and b in summary:
             k, n = probe.wins(summary, a, b)
-            win_lines.append(f"- {a} beats {b} on {k} of {n} tasks{probe.seed_spread(results, b)}")
+            every = ""
+            if len(seeds) > 1 and any(r["row"] == b and r["seed"] == seeds[1] for r in results):
+                every = f", every one of its {len(seeds)} seeds on {probe.wins_over_every_seed(results, a, b)[0]}"
+            win_lines.append(f"- {a} beats {b} on {k} of {n} tasks{every}{probe.seed_spread(results, b)}")
     caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
                f"never the paper's models); {train_frames or 'all the'} training frames a task"
