@@ -170,7 +170,7 @@ def test_a_results_dir_under_a_dangling_symlink_is_refused_before_any_work(tmp_p
 @pytest.mark.parametrize("argv", [
     ["probe"],
     ["probe", "--seeds", "0"],
-    ["probe", "--rows", "clip,vc1,dinov2-base,siglip,sd-vae,theia", "--seeds", "0,1,2", "--out", "results/probe/twins"],
+    ["probe", "--rows", "clip,vc1,dinov2-base,siglip,sd-vae,theia", "--seeds", "0,1,2", "--out", "results/probe/train-300"],
     ["probe", "--task", "reacher-easy", "--task", "pen,relocate", "--rows", "siglip", "--seeds", "0",
      "--out", "/tmp/a dir", "--weights", "siglip=/tmp/w x/siglip-small"],
     ["probe", "--rows", "backbones", "--train-frames", "all", "--out", "results/probe/train-all"],

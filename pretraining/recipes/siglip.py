@@ -63,6 +63,10 @@ width 64, causal, pooled at <eos>, a linear map to 128), 0.360 (4/12; sigmoid 4.
 and either text tower, contrastive training of this image tower loses the state that training open_clip's ViT of
 the same width, depth and patch keeps: what differs is the tower (no pre-norm, no class token, the
 attention-pooling head whose loss reaches every last-block patch token).
+How many frames the probe is fitted on (``bench probe --train-frames``, twins over seeds 0-2): the shipped tower is
+under its twins at 100 frames a task (0.292 vs 0.343) and at 300 (0.383 vs 0.391), over them with the whole split
+(0.410 vs 0.398, 5/12 tasks), where CLIP and VC-1 small fall under theirs: the contrastive and MAE towers' margins
+are inside the twins' spread at every size, and this tower is the one whose features are least sample-efficient.
 """
 from __future__ import annotations
 
