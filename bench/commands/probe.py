@@ -163,8 +163,7 @@ def run(args) -> int:
                                train_frames=train_frames)
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2",
-                                            "alpha"])
+    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2", "alpha"])
     w.writeheader()
     for r in results:
         w.writerow({k: r.get(k, "") for k in w.fieldnames})
@@ -173,9 +172,9 @@ def run(args) -> int:
     for a, b in probe.PAIRS + [("SD 1.5 small (d+m, t=0)", "SD 1.5 small, random U-Net (trained VAE)")]:
         if a in summary and b in summary:
             k, n = probe.wins(summary, a, b)
-            every = ""
-            if len(seeds) > 1 and any(r["row"] == b and r["seed"] == seeds[1] for r in results):
-                every = f", every one of its {len(seeds)} seeds on {probe.wins_over_every_seed(results, a, b)[0]}"
+            twin_seeds = {r["seed"] for r in results if r["row"] == b}
+            every = (f", every one of its {len(twin_seeds)} seeds on {probe.wins_over_every_seed(results, a, b)[0]}"
+                     if len(twin_seeds) > 1 else "")
             win_lines.append(f"- {a} beats {b} on {k} of {n} tasks{every}{probe.seed_spread(results, b)}")
     caption = (f"Held-out R^2 (per dimension, floored at 0) of ridge probes to the state a frame shows (DMC: its "
                f"observation without velocities; else qpos) (profile `{prof.name}`: small backbones pretrained here, "
@@ -188,9 +187,8 @@ def run(args) -> int:
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
-    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds, "train_frames": train_frames or "all",
-                                    "summary": summary,
-                                    "weights": given,
+    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds,
+                                    "train_frames": train_frames or "all", "summary": summary, "weights": given,
                                     "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
                                     "protocol": probe.__doc__})
     print("\n".join(win_lines))
