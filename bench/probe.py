@@ -27,8 +27,9 @@ POOL = 4
 SPLIT_FRAMES = {"train": 300, "val": 100, "test": 150}
 
 
-def _spaced(idx: np.ndarray, n: int) -> np.ndarray:
-    return idx if len(idx) <= n else idx[np.linspace(0, len(idx) - 1, n).round().astype(int)]
+def _spaced(idx: np.ndarray, n: int | None) -> np.ndarray:
+    """``n`` indices evenly spaced over ``idx`` (all of them when ``n`` is None or not fewer)."""
+    return idx if n is None or len(idx) <= n else idx[np.linspace(0, len(idx) - 1, n).round().astype(int)]
 
 
 def ridge_fit_predict(xtr: np.ndarray, ytr: np.ndarray, xs: list[np.ndarray], alpha: float) -> list[np.ndarray]:
@@ -160,8 +161,7 @@ def probe_frames(task: str, size: int = 64, train_frames: int | None = SPLIT_FRA
     c = load_task_corpus(task, size)
     kind, cols = target_columns(task)
     target = c.obs[:, cols] if kind == "obs" else c.states[:, 1:1 + cols]
-    counts = {**SPLIT_FRAMES, "train": train_frames if train_frames is not None else len(c.frames)}
-    idx = {k: _spaced(c.split(k), n) for k, n in counts.items()}
+    idx = {k: _spaced(c.split(k), n) for k, n in {**SPLIT_FRAMES, "train": train_frames}.items()}
     return {k: c.frames[v] for k, v in idx.items()}, {k: target[v].astype(np.float64) for k, v in idx.items()}
 
 

@@ -528,8 +528,12 @@ def test_probe_train_frames_picks_how_many_training_frames_fit_the_probe(small_p
     """`--train-frames N` fits each probe on N frames evenly spaced over the recipes' split, `all` on every one;
     the count is in each CSV row, probe.json and the caption's regenerate line; a bad count is refused first."""
     from bench.cli import main
-    from bench.probe import probe_frames
+    from bench.commands.probe import DEFAULTS
+    from bench.probe import SPLIT_FRAMES, probe_frames
     from pretraining.corpus import load_task_corpus
+
+    # The CLI's default is written there as text (the command module stays light to import): it must be the probe's.
+    assert DEFAULTS["train_frames"] == str(SPLIT_FRAMES["train"])
 
     monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})
     whole = len(load_task_corpus("reacher-easy", 64).split("train"))

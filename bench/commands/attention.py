@@ -41,7 +41,7 @@ def _ints(text: str | None, flag: str):
         values = [int(v) for v in name_list(text, flag, "token", "3,11")]
     except ValueError as e:
         raise UserError(f"bad {flag} {text!r}", f"give comma-separated integers, e.g. {flag} 3,11") from e
-    if not values or min(values) < 1:
+    if min(values) < 1:  # name_list refused an empty list
         raise UserError(f"bad {flag} {text!r}", f"tokens count from 1: give e.g. {flag} 3,11")
     return values
 
