@@ -8,6 +8,9 @@ text are all positives of each other (targets spread evenly over them) rather th
 Shipped: ``open_clip_config.json`` + ``open_clip_model.safetensors`` (the image tower, open_clip's key names,
 read by the ``clip`` encoder) and ``text_encoder/`` + ``tokenizer/`` (Hugging Face layout, read by
 ``sd15-small`` as its frozen text encoder).
+Probe (results/probe/train-300): the shipped weights 0.403 vs their twins' 0.392 (9/12 tasks).  Retrained on an
+AVX2 AMD EPYC (the shipped ones came from an earlier machine), this recipe's weights probe 0.373 vs the seed-0
+twin's 0.387 (6/12; reacher 0.074 vs 0.359): its gain does not survive a retrain, so it is not shown to beat random.
 """
 from __future__ import annotations
 
