@@ -133,6 +133,41 @@ def tiny_weights(tmp_path_factory):
     return root, summaries
 
 
+def _exported_tensors(folder):
+    """Every tensor a recipe wrote under ``folder``, by file and key (a .pth's bytes also hold a random id)."""
+    from safetensors.torch import load_file
+
+    out = {}
+    for f in sorted(folder.rglob("*.safetensors")):
+        out.update({(f.name, k): v for k, v in load_file(str(f)).items()})
+    for f in sorted(folder.rglob("*.pth")):
+        out.update({(f.name, k): v for k, v in torch.load(f, weights_only=True)["model"].items()})
+    return out
+
+
+def test_a_recipe_run_is_its_seeds(tmp_path, monkeypatch):
+    """Two runs of each recipe, started from different global RNG states and without a checkpoint to resume,
+    export the same tensors: every module is built and every draw made from the recipe's own seed."""
+    from bench.commands.pretrain import order
+    from bench.registry import RECIPES
+
+    fast = {"clip-small": dict(steps=2, batch=8), "sd15-small": dict(steps=2, batch=8, vae_steps=2, vae_batch=4),
+            "vc1-small": dict(steps=2, batch=8), "dinov2-small": dict(steps=2, batch=8),
+            "siglip-small": dict(steps=2, batch=8), "theia-small": dict(steps=2, batch=8)}
+    assert set(fast) == set(RECIPES.names())
+    pool = toy_pool(16)
+    for rep in (1, 2):
+        monkeypatch.setenv("ORCA_CACHE", str(tmp_path / f"cache{rep}"))
+        torch.manual_seed(rep)
+        for name in order(list(fast)):
+            dataclasses.replace(RECIPES.get(name), warmup=1, **fast[name]).run(tmp_path / f"w{rep}" / name, pool=pool)
+    for name in fast:
+        first, second = _exported_tensors(tmp_path / "w1" / name), _exported_tensors(tmp_path / "w2" / name)
+        assert first and first.keys() == second.keys(), name
+        differ = [k for k in first if not torch.equal(first[k], second[k])]
+        assert not differ, f"{name}: {differ[:3]}"
+
+
 def test_every_recipe_lowers_its_loss(tiny_weights):
     _, summaries = tiny_weights
     for name, s in summaries.items():

@@ -8,9 +8,10 @@ text are all positives of each other (targets spread evenly over them) rather th
 Shipped: ``open_clip_config.json`` + ``open_clip_model.safetensors`` (the image tower, open_clip's key names,
 read by the ``clip`` encoder) and ``text_encoder/`` + ``tokenizer/`` (Hugging Face layout, read by
 ``sd15-small`` as its frozen text encoder).
-Probe (results/probe/train-300): the shipped weights 0.403 vs their twins' 0.392 (9/12 tasks).  Retrained on an
-AVX2 AMD EPYC (the shipped ones came from an earlier machine), this recipe's weights probe 0.373 vs the seed-0
-twin's 0.387 (6/12; reacher 0.074 vs 0.359): its gain does not survive a retrain, so it is not shown to beat random.
+Probe (results/probe/train-300): the shipped weights 0.403 vs their twins' 0.392 (9/12 tasks).  The shipped weights
+drew the text projection's init from the unseeded global generator (now seeded, so a rerun on one machine gives
+the same tensors); retrained, seeded, on an AVX2 AMD EPYC this recipe probes 0.386 vs the same twins' 0.392, over
+them on 9 of 12 tasks (reacher 0.103 vs 0.397): by task count it beats random, by the mean it is inside the noise.
 """
 from __future__ import annotations
 
@@ -94,7 +95,9 @@ class ClipRecipe(RecipeConfig):
 
         pool = self.pool(pool)
         visual, text = build_towers(self.seed)
-        heads = nn.ModuleDict({"text_proj": nn.Linear(TEXT["hidden"], EMBED_DIM, bias=False)})
+        with torch.random.fork_rng(devices=[]):  # seeded as the towers are: a run is its seed's
+            torch.manual_seed(self.seed + 1)
+            heads = nn.ModuleDict({"text_proj": nn.Linear(TEXT["hidden"], EMBED_DIM, bias=False)})
         heads.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
         ids = TextIds()
         trainer = Trainer(self.name, {"visual": visual, "text": text, "heads": heads}, self.steps, self.lr,

@@ -69,19 +69,20 @@ under its twins at 100 frames a task (0.292 vs 0.343) and at 300 (0.383 vs 0.391
 are inside the twins' spread at every size, and this tower is the one whose features are least sample-efficient.
 Run to run: the shipped recipe retrained on an AVX2 AMD EPYC (Zen 3; the shipped weights came from an earlier
 machine) gives other weights, which probe 0.368 (3/12) where the shipped ones probe 0.383: float rounding across
-CPUs moves a trained tower's probe by about 0.015, so most single-run differences between the recipes above are
-noise.  Six more there, each one run, against the seed-0 twin's 0.389 at 300 frames: the EMA teacher exported in
-place of the student, 0.365 (4/12); a 2-hidden-layer MLP projector (128-512-512-128, dropped at export) between
-the pooled embedding and the sigmoid loss, so that the loss's pull lands on layers the encoder does not read,
-0.380 (7/12); captions that name the state the probe asks for (40% of captions "<task>: " and 4 of the frame's
-joints at random, each "<joint> lowest / low / middle / high / highest" by its quintile over the task's training
-frames), 0.365 (3/12); as a control, dinov2-small's DINO recipe unchanged on this tower, with no text, 0.396
-(7/12): DINO's self-distillation moves this tower a little above its twin, as SigLIP 2's does not; and that
-self-distillation (2 global + 4 local crops, the EMA teacher on the globals, from the start) together with the
-sigmoid loss through the projector: at sigmoid weight 1, 0.374 (8/12, the EMA teacher; walker-walk 0.136, reacher
-0.107) and 0.353 (the student; reacher 0.000); at weight 0.3, 0.383 (5/12, teacher) and 0.396 (6/12, student).
-The two over the twin's mean, 0.396 each (the control without text, and the student at weight 0.3), are inside
-that noise and win 7 and 6 of 12 tasks: no recipe yet makes this tower beat its twin on most tasks by a margin.
+CPUs (this recipe's runs on one machine are identical) moves a trained tower's probe by about 0.015, so most
+single-run differences between the recipes above are noise. Six more there, each one run, against the seed-0 twin's
+0.389 at 300 frames: the EMA teacher exported in place of the student, 0.365 (4/12); a 2-hidden-layer MLP projector
+(128-512-512-128, dropped at export) between the pooled embedding and the sigmoid loss, so that the loss's pull
+lands on layers the encoder does not read, 0.380 (7/12); captions that name the state the probe asks for (40% of
+captions "<task>: " and 4 of the frame's joints at random, each "<joint> lowest / low / middle / high / highest" by
+its quintile over the task's training frames), 0.365 (3/12); as a control, dinov2-small's DINO recipe unchanged on
+this tower, with no text, 0.396 (7/12): DINO's self-distillation moves this tower a little above its twin, as SigLIP
+2's does not; and that self-distillation (2 global + 4 local crops, the EMA teacher on the globals, from the start)
+together with the sigmoid loss through the projector: at sigmoid weight 1, 0.374 (8/12, the EMA teacher; walker-walk
+0.136, reacher 0.107) and 0.353 (the student; reacher 0.000); at weight 0.3, 0.383 (5/12, teacher) and 0.396 (6/12,
+student). The two over the twin's mean, 0.396 each (the control without text, and the student at weight 0.3), are
+inside that noise and win 7 and 6 of 12 tasks: no recipe yet makes this tower beat its twin on most tasks by a
+margin.
 """
 from __future__ import annotations
 
