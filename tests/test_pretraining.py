@@ -158,9 +158,11 @@ def test_a_recipe_run_is_its_seeds(tmp_path, monkeypatch):
     pool = toy_pool(16)
     for rep in (1, 2):
         monkeypatch.setenv("ORCA_CACHE", str(tmp_path / f"cache{rep}"))
-        torch.manual_seed(rep)
-        for name in order(list(fast)):
-            dataclasses.replace(RECIPES.get(name), warmup=1, **fast[name]).run(tmp_path / f"w{rep}" / name, pool=pool)
+        with torch.random.fork_rng(devices=[]):  # the other tests' global generator is left as it was
+            torch.manual_seed(rep)
+            for name in order(list(fast)):
+                cfg = dataclasses.replace(RECIPES.get(name), warmup=1, **fast[name])
+                cfg.run(tmp_path / f"w{rep}" / name, pool=pool)
     for name in fast:
         first, second = _exported_tensors(tmp_path / "w1" / name), _exported_tensors(tmp_path / "w2" / name)
         assert first and first.keys() == second.keys(), name
