@@ -115,22 +115,26 @@ def _first_last(log, key="loss"):
     return float(np.mean(vals[:2])), float(np.mean(vals[-2:]))
 
 
-@pytest.fixture(scope="module")
-def tiny_weights(tmp_path_factory):
-    """Every recipe run for a few steps on the toy pool into one weights root (sd15 reads clip's text tower)."""
+def train_every_recipe(root, pool, steps: int, batch: int, **settings) -> dict:
+    """Every recipe for ``steps`` steps on ``pool`` into the weights root ``root`` (sd15 reads clip's text tower,
+    theia its teachers), in dependency order -> their summaries.  DINO's multi-crop and SD's VAE take half the batch."""
     from bench.commands.pretrain import order
     from bench.registry import RECIPES
 
+    fast = {"clip-small": dict(steps=steps, batch=batch),
+            "sd15-small": dict(steps=steps, batch=batch, vae_steps=steps, vae_batch=batch // 2),
+            "vc1-small": dict(steps=steps, batch=batch), "dinov2-small": dict(steps=steps, batch=batch // 2),
+            "siglip-small": dict(steps=steps, batch=batch), "theia-small": dict(steps=steps, batch=batch)}
+    assert set(fast) == set(RECIPES.names())
+    return {name: dataclasses.replace(RECIPES.get(name), **settings, **fast[name]).run(root / name, pool=pool)
+            for name in order(list(fast))}
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    """Every recipe run for a few steps on the toy pool into one weights root."""
     root = tmp_path_factory.mktemp("weights")
-    fast = {"clip-small": dict(steps=16, batch=16), "sd15-small": dict(steps=16, batch=16, vae_steps=16, vae_batch=8),
-            "vc1-small": dict(steps=16, batch=16), "dinov2-small": dict(steps=16, batch=8),
-            "siglip-small": dict(steps=16, batch=16), "theia-small": dict(steps=16, batch=16)}
-    summaries = {}
-    pool = toy_pool()
-    for name in order(list(fast)):
-        cfg = dataclasses.replace(RECIPES.get(name), warmup=2, lr=2e-3, **fast[name])
-        summaries[name] = cfg.run(root / name, pool=pool)
-    return root, summaries
+    return root, train_every_recipe(root, toy_pool(), steps=16, batch=16, warmup=2, lr=2e-3)
 
 
 def _exported_tensors(folder):
@@ -148,22 +152,15 @@ def _exported_tensors(folder):
 def test_a_recipe_run_is_its_seeds(tmp_path, monkeypatch):
     """Two runs of each recipe, started from different global RNG states and without a checkpoint to resume,
     export the same tensors: every module is built and every draw made from the recipe's own seed."""
-    from bench.commands.pretrain import order
     from bench.registry import RECIPES
 
-    fast = {"clip-small": dict(steps=2, batch=8), "sd15-small": dict(steps=2, batch=8, vae_steps=2, vae_batch=4),
-            "vc1-small": dict(steps=2, batch=8), "dinov2-small": dict(steps=2, batch=8),
-            "siglip-small": dict(steps=2, batch=8), "theia-small": dict(steps=2, batch=8)}
-    assert set(fast) == set(RECIPES.names())
     pool = toy_pool(16)
     for rep in (1, 2):
         monkeypatch.setenv("ORCA_CACHE", str(tmp_path / f"cache{rep}"))
         with torch.random.fork_rng(devices=[]):  # the other tests' global generator is left as it was
             torch.manual_seed(rep)
-            for name in order(list(fast)):
-                cfg = dataclasses.replace(RECIPES.get(name), warmup=1, **fast[name])
-                cfg.run(tmp_path / f"w{rep}" / name, pool=pool)
-    for name in fast:
+            train_every_recipe(tmp_path / f"w{rep}", pool, steps=2, batch=8, warmup=1)
+    for name in RECIPES.names():
         first, second = _exported_tensors(tmp_path / "w1" / name), _exported_tensors(tmp_path / "w2" / name)
         assert first and first.keys() == second.keys(), name
         differ = [k for k in first if not torch.equal(first[k], second[k])]

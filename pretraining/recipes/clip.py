@@ -36,6 +36,7 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 def build_towers(seed: int):
+    """The image tower, the text tower and the text projection, all drawn from ``seed``."""
     from open_clip.model import CLIPVisionCfg, _build_vision_tower
 
     from encoders.text import tiny_text_config
@@ -45,7 +46,8 @@ def build_towers(seed: int):
         torch.manual_seed(seed)
         visual = _build_vision_tower(EMBED_DIM, CLIPVisionCfg(**VISION))
         text = CLIPTextModel(tiny_text_config(**TEXT))
-    return visual, text
+        text_proj = nn.Linear(TEXT["hidden"], EMBED_DIM, bias=False)
+    return visual, text, text_proj
 
 
 class TextIds:
@@ -94,10 +96,8 @@ class ClipRecipe(RecipeConfig):
         from pretraining.trainer import Trainer
 
         pool = self.pool(pool)
-        visual, text = build_towers(self.seed)
-        with torch.random.fork_rng(devices=[]):  # seeded as the towers are: a run is its seed's
-            torch.manual_seed(self.seed + 1)
-            heads = nn.ModuleDict({"text_proj": nn.Linear(TEXT["hidden"], EMBED_DIM, bias=False)})
+        visual, text, text_proj = build_towers(self.seed)
+        heads = nn.ModuleDict({"text_proj": text_proj})
         heads.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
         ids = TextIds()
         trainer = Trainer(self.name, {"visual": visual, "text": text, "heads": heads}, self.steps, self.lr,
