@@ -10,8 +10,9 @@ read by the ``clip`` encoder) and ``text_encoder/`` + ``tokenizer/`` (Hugging Fa
 ``sd15-small`` as its frozen text encoder).
 Probe (results/probe/train-300): the shipped weights 0.403 vs their twins' 0.392 (9/12 tasks).  The shipped weights
 drew the text projection's init from the unseeded global generator (now seeded, so a rerun on one machine gives
-the same tensors); retrained, seeded, on an AVX2 AMD EPYC this recipe probes 0.386 vs the same twins' 0.392, over
-them on 9 of 12 tasks (reacher 0.103 vs 0.397): by task count it beats random, by the mean it is inside the noise.
+the same tensors); retrained, seeded, on an AVX2 AMD EPYC this recipe probes 0.373 vs the same twins' 0.392, over
+them on 8 of 12 tasks (reacher 0.078 vs 0.397), and 0.386 (9/12) with the projection drawn from seed + 1: by task
+count it beats random, by the mean it is inside the noise.
 """
 from __future__ import annotations
 
