@@ -82,7 +82,23 @@ together with the sigmoid loss through the projector: at sigmoid weight 1, 0.374
 0.136, reacher 0.107) and 0.353 (the student; reacher 0.000); at weight 0.3, 0.383 (5/12, teacher) and 0.396 (6/12,
 student). The two over the twin's mean, 0.396 each (the control without text, and the student at weight 0.3), are
 inside that noise and win 7 and 6 of 12 tasks: no recipe yet makes this tower beat its twin on most tasks by a
-margin.
+margin.  Those two draws, retrained from other seeds there (probed against the three twins' 0.391, seeds 0-2): the
+sigmoid loss at weight 0.3 with DINO's self-distillation (SILC's pairing), seeds 1 / 2, 0.374 / 0.387 (4/12 each);
+the DINO control without text, seeds 1 / 2, 0.389 (5/12) / 0.383 (7/12).  So no objective tried, with text or
+without, trains this tower past its twin over three seeds.  And SimMIM's masked-pixel prediction (half the patch
+embeddings replaced by the mask token, a linear head from each last-block token to its patch's per-patch-normalised
+pixels, MSE on the masked patches, weight 1, from the start), to make the tokens the encoder is read at keep the
+image: with the sigmoid loss alone 0.370, with the shipped recipe 0.362 (4/12 each, seed-0 twin 0.389; walker-walk
+0.087 / 0.098, drawer-open 0.673 / 0.675 vs 0.745): predicting pixels costs MetaWorld's object positions as well.
+The shipped recipe itself from seeds 1 / 2 there: 0.376 (3/12) / 0.373 (6/12) vs the seed-0 twin's 0.389, with
+seed 0's 0.368 a mean of 0.372 over three training seeds, against the twins' 0.391 over three: a deficit of about
+0.02, twice the noise of one run.  Nor capacity: at width 192 (6 heads, MLP 768; 7.4 MB, inside the weights
+budget) the shipped recipe probes 0.366 vs its own seed-0 twin's 0.381 (6/12), and the DINO control 0.390 vs its
+three twins' 0.388 (7/12).
+The features' effective rank (RankMe, exp of the entropy of the normalised singular values of the 300 training
+frames' pooled features) is lower than the twin's for every trained backbone here, and lowest, relative to its twin,
+for this tower (drawer-open 80 vs 173; CLIP small 122 vs 163, DINOv2 small 150 vs 150), but it does not track the
+probe (SD-VAE small: 12 vs 38, while winning 11 of 12 tasks), so ``bench probe`` does not report it.
 """
 from __future__ import annotations
 
