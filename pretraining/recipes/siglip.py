@@ -76,8 +76,8 @@ single-run differences between the recipes above are noise. Six more there, each
 lands on layers the encoder does not read, 0.380 (7/12); captions that name the state the probe asks for (40% of
 captions "<task>: " and 4 of the frame's joints at random, each "<joint> lowest / low / middle / high / highest" by
 its quintile over the task's training frames), 0.365 (3/12); as a control, dinov2-small's DINO recipe unchanged on
-this tower, with no text, 0.396 (7/12): DINO's self-distillation moves this tower a little above its twin, as SigLIP
-2's does not; and that self-distillation (2 global + 4 local crops, the EMA teacher on the globals, from the start)
+this tower, with no text, 0.396 (7/12): one draw over its twin (from two more seeds, below, it ties), where SigLIP
+2's does not reach it; and that self-distillation (2 global + 4 local crops, the EMA teacher on the globals, from the start)
 together with the sigmoid loss through the projector: at sigmoid weight 1, 0.374 (8/12, the EMA teacher; walker-walk
 0.136, reacher 0.107) and 0.353 (the student; reacher 0.000); at weight 0.3, 0.383 (5/12, teacher) and 0.396 (6/12,
 student). The two over the twin's mean, 0.396 each (the control without text, and the student at weight 0.3), are
