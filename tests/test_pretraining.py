@@ -215,6 +215,21 @@ def test_siglip_dense_losses_join_late_and_mask_only_masked_patches(tiny_weights
     assert not torch.allclose(plain[0], masked[0]) and torch.allclose(plain[1], masked[1], atol=1e-6)
 
 
+def test_siglip_tower_starts_from_pytorch_defaults(tmp_path):
+    """siglip-small starts from PyTorch's per-layer defaults (its position table nn.Embedding's N(0, 1)), not
+    transformers' SigLIP init (std 1/sqrt(width)), whose patch tokens start nearly parallel: one small step later
+    the exported table still has the defaults' scale."""
+    from transformers import SiglipVisionModel
+
+    from bench.registry import RECIPES
+
+    recipe = dataclasses.replace(RECIPES.get("siglip-small"), steps=1, batch=8, warmup=1, lr=1e-4)
+    recipe.run(tmp_path / "w", pool=toy_pool())
+    model = SiglipVisionModel.from_pretrained(str(tmp_path / "w"))
+    table = getattr(model, "vision_model", model).embeddings.position_embedding.weight  # transformers 4.x nests it
+    assert 0.9 < float(table.detach().std()) < 1.1
+
+
 def test_recipe_outputs_load_through_the_real_loaders(tiny_weights):
     from bench.build import FROZEN_ENCODER_SEED
     from bench.config import override
