@@ -573,6 +573,46 @@ def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, mon
                             f"{tmp_path / 'changed'} --weights siglip={changed}`.")
 
 
+def test_probe_update_reprobes_only_the_named_encoders_rows(small_plan, tmp_path, monkeypatch, capsys):
+    """`bench probe --update siglip` after retraining siglip: its rows are measured again, every other row is the
+    table's own, in the full command's order, and probe.json says which; a folder without a table, a table made
+    with other seeds, or an encoder no row reads is refused before any work (exit 2, the table untouched)."""
+    from safetensors.torch import load_file, save_file
+
+    from bench.cli import main
+
+    monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})
+    changed = tmp_path / "changed"
+    shutil.copytree(REPO_ROOT / "weights" / "siglip-small", changed)
+    state = load_file(str(changed / "model.safetensors"))
+    key = next(k for k in state if "patch_embedding.weight" in k)
+    state[key] = state[key].flip(0).contiguous()
+    save_file(state, str(changed / "model.safetensors"), metadata={"format": "pt"})
+    (changed / "card.json").unlink()
+    out = tmp_path / "table"
+    base = ["probe", "--rows", "siglip,vc1", "--task", "reacher-easy", "--seeds", "0", "--out", str(out)]
+    assert main(base) == 0
+    read = lambda: list(csv.DictReader(io.StringIO((out / "probe.csv").read_text())))  # noqa: E731
+    before, caption = read(), (out / "probe.md").read_text().splitlines()[0]
+    assert main([*base, "--update", "siglip", "--weights", f"siglip={changed}"]) == 0
+    after = read()
+    assert [r["row"] for r in after] == [r["row"] for r in before]
+    same = lambda label: [r for r in after if r["row"] == label] == [r for r in before if r["row"] == label]  # noqa: E731
+    assert same("VC-1 small") and same("VC-1 small, random twin") and same("SigLIP small, random twin")
+    assert not same("SigLIP small")
+    meta = json.loads((out / "probe.json").read_text())
+    assert meta["updated"]["encoders"] == ["siglip"] and "git_commit" in meta["updated"]["previous"]
+    assert "--update" not in (out / "probe.md").read_text().splitlines()[0] and caption.startswith("Held-out")
+    capsys.readouterr()
+    written = (out / "probe.csv").read_bytes()
+    for argv, problem in (([*base[:-1], str(tmp_path / "empty"), "--update", "siglip"], "holds no probe table"),
+                          ([*base[:6], "0,1", *base[7:], "--update", "siglip"], "has seeds [0]"),
+                          ([*base, "--update", "clip"], "no probed row reads that encoder")):
+        assert main(argv) == 2
+        assert problem in capsys.readouterr().err
+    assert (out / "probe.csv").read_bytes() == written
+
+
 def test_probe_train_frames_picks_how_many_training_frames_fit_the_probe(small_plan, tmp_path, monkeypatch, capsys):
     """`--train-frames N` fits each probe on N frames evenly spaced over the recipes' split, `all` on every one;
     the count is in each CSV row, probe.json and the caption's regenerate line; a bad count is refused first."""

@@ -21,6 +21,10 @@ def add_parser(sub):
                         f"1,100-1,250 a task) (default {DEFAULTS['train_frames']})")
     p.add_argument("--out", default=None,
                    help="output folder (default results/probe for --rows all, else results/probe/<rows>)")
+    p.add_argument("--update", default=None, metavar="ENCODERS",
+                   help="re-probe only these encoders' rows (comma-separated, e.g. siglip after retraining it) and "
+                        "keep every other row of the table already in the output folder, which must have been "
+                        "made with the same --rows, --task, --seeds and --train-frames")
     p.add_argument("--weights", action="append", default=[], metavar="ENCODER=PATH",
                    help="probe these weights for ENCODER instead of the profile's, e.g. siglip=/tmp/w/siglip-small "
                         "after `bench pretrain siglip-small --out /tmp/w` (repeatable; needs --out)")
@@ -82,6 +86,43 @@ def with_weights(prof, given: list[str], rows, out):
     return dataclasses.replace(prof, encoder_settings=settings), dict(sorted(paths.items()))
 
 
+CSV_FIELDS = ["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2", "alpha"]
+
+
+def kept_results(out, rows, encoders: list[str], header: dict) -> list[dict]:
+    """``--update``: the results of ``out``'s table for every row whose encoder is not in ``encoders`` (raw pixels
+    are always re-probed: they are cheap); UserError, before any work, when the folder holds no table, one made
+    with other tasks, seeds, frame count or profile than ``header``, or one lacking a kept row."""
+    import csv
+    import json
+
+    from bench.errors import UserError
+
+    probed = sorted({r.encoder for r in rows})
+    unknown = [e for e in encoders if e not in probed]
+    if unknown:
+        raise UserError(f"--update {','.join(unknown)}: no probed row reads that encoder",
+                        f"name encoders of --rows: {', '.join(probed)}")
+    table, meta = out / "probe.csv", out / "probe.json"
+    if not (table.is_file() and meta.is_file()):
+        raise UserError(f"--update: {out} holds no probe table (probe.csv and probe.json)",
+                        "run the full command first (without --update), or give the folder of the table to update")
+    made = json.loads(meta.read_text())
+    for key in ("profile", "tasks", "seeds", "train_frames"):
+        if made.get(key) != header[key]:
+            raise UserError(f"--update: {out}'s table has {key} {made.get(key)!r}, this command {header[key]!r}",
+                            "give the flags of the table's own Regenerate line (probe.md's caption), plus --update")
+    wanted = {r.label for r in rows if r.encoder not in encoders}
+    types = {"seed": int, "dims": int, "train_frames": int, "r2": float, "val_r2": float, "alpha": float}
+    kept = [{k: types[k](v) if k in types and v != "" else v for k, v in r.items()}
+            for r in csv.DictReader(table.open(newline="")) if r["row"] in wanted]
+    missing = sorted(wanted - {r["row"] for r in kept})
+    if missing:
+        raise UserError(f"--update: {out}'s table lacks rows {', '.join(missing)}",
+                        "run the full command (without --update) to make every row")
+    return kept
+
+
 def output_folder(rows: list[str], out: str | None):
     """``--out``, else results/probe for every row and results/probe/<rows> for a subset, so that probing a
     few rows never overwrites the full committed table; ``rows`` as ``name_list`` read them (stripped)."""
@@ -96,6 +137,7 @@ def output_folder(rows: list[str], out: str | None):
 def run(args) -> int:
     import csv
     import io
+    import json
     from pathlib import Path
 
     import torch
@@ -158,12 +200,17 @@ def run(args) -> int:
     from bench.io import check_writable_dir
 
     out = check_writable_dir(output_folder(asked, args.out), "--out")
+    header = {"profile": prof.name, "tasks": tasks, "seeds": list(seeds), "train_frames": train_frames or "all"}
+    update = name_list(args.update, "--update", "encoder", "siglip,clip") if args.update is not None else None
+    kept = kept_results(out, rows, update, header) if update else []
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    results = probe.run_probes(rows, tasks, prof, seeds, progress=lambda m: print(m, flush=True),
-                               train_frames=train_frames)
+    fresh = probe.run_probes([r for r in rows if not update or r.encoder in update], tasks, prof, seeds,
+                             progress=lambda m: print(m, flush=True), train_frames=train_frames)
+    order = ["raw pixels 16x16"] + [r.label for r in rows]  # the full command's row order
+    results = sorted(fresh + kept, key=lambda r: order.index(r["row"]))
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2", "alpha"])
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
     w.writeheader()
     for r in results:
         w.writerow({k: r.get(k, "") for k in w.fieldnames})
@@ -187,10 +234,13 @@ def run(args) -> int:
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
-    write_json(out / "probe.json", {"profile": prof.name, "tasks": tasks, "seeds": seeds,
-                                    "train_frames": train_frames or "all", "summary": summary, "weights": given,
-                                    "git_commit": git_commit(), "versions": package_versions(), "machine": machine(),
-                                    "protocol": probe.__doc__})
+    previous = json.loads((out / "probe.json").read_text()) if update else {}
+    write_json(out / "probe.json", {**header, "summary": summary, "weights": given, "git_commit": git_commit(),
+                                    "versions": package_versions(), "machine": machine(), "protocol": probe.__doc__,
+                                    # --update: the rows this write measured; the kept rows' own provenance
+                                    **({"updated": {"encoders": update, "previous": {
+                                        k: previous.get(k) for k in ("git_commit", "machine", "updated")}}}
+                                       if update else {})})
     print("\n".join(win_lines))
     print(f"probe: wrote {out}/probe.md, .csv, .json, .png")
     return 0
