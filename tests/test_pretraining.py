@@ -540,23 +540,29 @@ def test_pretrain_command_writes_weights_card_and_curve(tmp_path, monkeypatch):
     assert not list((tmp_path / "cache" / "pretrain" / "vc1-small").glob("*/checkpoint.pt"))
 
 
+def changed_siglip_copy(folder):
+    """A copy of the shipped siglip-small with its patch filters reordered (other features, same shapes) and no
+    card (its checksums no longer hold)."""
+    from safetensors.torch import load_file, save_file
+
+    shutil.copytree(REPO_ROOT / "weights" / "siglip-small", folder)
+    state = load_file(str(folder / "model.safetensors"))
+    key = next(k for k in state if "patch_embedding.weight" in k)
+    state[key] = state[key].flip(0).contiguous()
+    save_file(state, str(folder / "model.safetensors"), metadata={"format": "pt"})
+    (folder / "card.json").unlink()
+    return folder
+
+
 def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, monkeypatch):
     """`bench probe --weights siglip=DIR`: a copy of the shipped weights probes exactly as they do, a changed
     copy differently (its twin, re-initialised, the same), and probe.json names the folder it read."""
-    from safetensors.torch import load_file, save_file
-
     from bench.cli import main
 
     monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})  # enough held-out frames for R^2 above 0
 
-    same, changed = tmp_path / "same", tmp_path / "changed"
+    same, changed = tmp_path / "same", changed_siglip_copy(tmp_path / "changed")
     shutil.copytree(REPO_ROOT / "weights" / "siglip-small", same)
-    shutil.copytree(same, changed)
-    state = load_file(str(changed / "model.safetensors"))
-    key = next(k for k in state if "patch_embedding.weight" in k)
-    state[key] = state[key].flip(0).contiguous()  # other filters, same shapes
-    save_file(state, str(changed / "model.safetensors"), metadata={"format": "pt"})
-    (changed / "card.json").unlink()  # its checksums no longer hold
     base = ["probe", "--rows", "siglip", "--task", "reacher-easy", "--seeds", "0"]
     summaries = {}
     for name, extra in (("shipped", []), ("same", ["--weights", f"siglip={same}"]),
@@ -576,19 +582,12 @@ def test_probe_reads_weights_given_on_the_command_line(small_plan, tmp_path, mon
 def test_probe_update_reprobes_only_the_named_encoders_rows(small_plan, tmp_path, monkeypatch, capsys):
     """`bench probe --update siglip` after retraining siglip: its rows are measured again, every other row is the
     table's own, in the full command's order, and probe.json says which; a folder without a table, a table made
-    with other seeds, or an encoder no row reads is refused before any work (exit 2, the table untouched)."""
-    from safetensors.torch import load_file, save_file
-
+    with other seeds or more rows, or an encoder no row reads is refused before any work (exit 2, the table
+    untouched)."""
     from bench.cli import main
 
     monkeypatch.setattr(small_plan, "PLAN", {"dmc": (12, 60)})
-    changed = tmp_path / "changed"
-    shutil.copytree(REPO_ROOT / "weights" / "siglip-small", changed)
-    state = load_file(str(changed / "model.safetensors"))
-    key = next(k for k in state if "patch_embedding.weight" in k)
-    state[key] = state[key].flip(0).contiguous()
-    save_file(state, str(changed / "model.safetensors"), metadata={"format": "pt"})
-    (changed / "card.json").unlink()
+    changed = changed_siglip_copy(tmp_path / "changed")
     out = tmp_path / "table"
     base = ["probe", "--rows", "siglip,vc1", "--task", "reacher-easy", "--seeds", "0", "--out", str(out)]
     assert main(base) == 0
@@ -605,9 +604,15 @@ def test_probe_update_reprobes_only_the_named_encoders_rows(small_plan, tmp_path
     assert "--update" not in (out / "probe.md").read_text().splitlines()[0] and caption.startswith("Held-out")
     capsys.readouterr()
     written = (out / "probe.csv").read_bytes()
+    old = tmp_path / "old"  # a table from before probe.json recorded its frame count
+    shutil.copytree(out, old)
+    (old / "probe.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "train_frames"}))
     for argv, problem in (([*base[:-1], str(tmp_path / "empty"), "--update", "siglip"], "holds no probe table"),
+                          ([*base[:-1], str(old), "--update", "siglip"], "does not record its train_frames"),
                           ([*base[:6], "0,1", *base[7:], "--update", "siglip"], "has seeds [0]"),
-                          ([*base, "--update", "clip"], "no probed row reads that encoder")):
+                          ([*base, "--update", "clip"], "no probed row reads that encoder"),
+                          ([base[0], "--rows", "siglip", *base[3:], "--update", "siglip"],
+                           "rows this command does not probe: VC-1 small")):
         assert main(argv) == 2
         assert problem in capsys.readouterr().err
     assert (out / "probe.csv").read_bytes() == written

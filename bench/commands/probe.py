@@ -109,13 +109,22 @@ def kept_results(out, rows, encoders: list[str], header: dict) -> list[dict]:
                         "run the full command first (without --update), or give the folder of the table to update")
     made = json.loads(meta.read_text())
     for key in ("profile", "tasks", "seeds", "train_frames"):
-        if made.get(key) != header[key]:
+        if key not in made:
+            raise UserError(f"--update: {out}'s table does not record its {key} (made by an older bench probe)",
+                            "run the full command (without --update) once to remake it")
+        if made[key] != header[key]:
             raise UserError(f"--update: {out}'s table has {key} {made.get(key)!r}, this command {header[key]!r}",
                             "give the flags of the table's own Regenerate line (probe.md's caption), plus --update")
+    with table.open(newline="") as f:
+        stored = list(csv.DictReader(f))
+    extra = sorted({r["row"] for r in stored} - {r.label for r in rows} - {"raw pixels 16x16"})
+    if extra:
+        raise UserError(f"--update: {out}'s table has rows this command does not probe: {', '.join(extra)}",
+                        "give the --rows of the table's own Regenerate line (probe.md's caption)")
     wanted = {r.label for r in rows if r.encoder not in encoders}
     types = {"seed": int, "dims": int, "train_frames": int, "r2": float, "val_r2": float, "alpha": float}
-    kept = [{k: types[k](v) if k in types and v != "" else v for k, v in r.items()}
-            for r in csv.DictReader(table.open(newline="")) if r["row"] in wanted]
+    kept = [{k: types[k](v) if k in types and v != "" else v for k, v in r.items()} for r in stored
+            if r["row"] in wanted]
     missing = sorted(wanted - {r["row"] for r in kept})
     if missing:
         raise UserError(f"--update: {out}'s table lacks rows {', '.join(missing)}",
