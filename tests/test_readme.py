@@ -39,9 +39,9 @@ SKIP = {
     "bench perf": "times every encoder at tiny and full size: about 5 min on 2 cores",
     "bench pretrain all": "trains every small backbone (about an hour on 2 cores); tests/test_pretraining.py runs "
                           "each recipe for a few steps",
-    "bench pretrain siglip-small": "trains siglip-small (about 9 min on 2 cores); tests/test_pretraining.py runs "
+    "bench pretrain siglip-small": "trains siglip-small (about 6 min on 2 cores); tests/test_pretraining.py runs "
                                    "`bench pretrain NAME --steps N --out DIR` end to end on a toy pool",
-    "bench probe": "probes 25 representations on 12 tasks (about 10 min); tests/test_pretraining.py checks the "
+    "bench probe": "probes 25 representations on 12 tasks (about 20 min on 2 cores); tests/test_pretraining.py checks the "
                    "probe on a known linear map",
 }
 #: Placeholder -> value ("{tmp}": a fresh empty folder).  DIR is the default, the clone's own results/: its

@@ -26,7 +26,9 @@ init with nn.Embedding's N(0, 1) table gives 0.56 raw, -0.01 centred.  From thos
 through training (0.03 centred; the tower shipped until stop 33, from transformers' init: 0.44).
 Measured (``bench probe --rows siglip --seeds 0,1,2 --weights siglip=DIR``, 300 frames a task, against the three
 twins' mean of 0.391, on an AVX2 AMD EPYC), this recipe from training seeds 0 / 1 / 2 gives 0.425 / 0.436 / 0.424
-(mean 0.428), over the twins' mean on 9 / 10 / 10 of 12 tasks.  Variants from these defaults, one change each:
+(mean 0.428), over the twins' mean on 9 / 10 / 10 of 12 tasks (those runs on 1 thread; the shipped weights,
+``bench pretrain siglip-small`` on 2 threads, differ by float rounding and probe 0.417, 10/12).  Variants from these
+defaults, one change each:
 - DINOv3's Gram anchoring (Simeoni et al. 2025; dino.txt uses it while aligning a tower to text): an MSE between
   each frame's token-to-token cosine matrix and that of a frozen copy of the tower at step 0, every step.  At
   weight 2 it gives 0.427 / 0.423 / 0.415 (11 / 12 / 10 of 12 tasks) from seeds 0 / 1 / 2, and at weight 10
@@ -41,7 +43,7 @@ Before stop 33 the recipe started from transformers' init.  41 runs from it, in 
 - SigLIP 1 (the sigmoid loss alone): 0.359.  Mean-pooled tokens at 800 steps: 0.344.  "<name>: <phrase>"
   captions: 0.366 to 0.383.  No crops with weight decay 1e-4: 0.360 to 0.374.  lr 3e-4: 0.365.  SigLIP's own
   labelling: 0.382.  Batches of 256: 0.361.
-- SigLIP 2's dense losses: 0.375 from 80% of training, 0.383 from 50% (shipped; retrained here from seeds 0 / 1 / 2:
+- SigLIP 2's dense losses: 0.375 from 80% of training, 0.383 from 50% (shipped then; retrained here from seeds 0 / 1 / 2:
   0.368 / 0.376 / 0.373), 0.364 from the start.  Masked weight 1: 0.374.  1000 steps: 0.366.  The sigmoid loss
   cut to weight 0.1 / 0.3: 0.365 / 0.357.  The EMA teacher exported: 0.365.
 - SigLIP 2's LocCa: the captioning decoder 0.378.  Referring expressions with the simulator's points: 0.370 / 0.360.
