@@ -23,6 +23,8 @@ import torch.nn.functional as F
 
 ALPHAS = tuple(10.0 ** k for k in range(-2, 6))
 POOL = 4
+#: The floor row every table has (``raw_pixel_features``).
+PIXELS_ROW = "raw pixels 16x16"
 #: Frames per task and split, evenly spaced over the split (the cost of a probe row is its frames' features).
 SPLIT_FRAMES = {"train": 300, "val": 100, "test": 150}
 
@@ -200,7 +202,7 @@ def run_probes(rows: list[ProbeRow], tasks: list[str], profile, seeds=(0, 1), pr
     for t in tasks:
         frames, targets = data[t]
         feats = {k: raw_pixel_features(v) for k, v in frames.items()}
-        results.append({"row": "raw pixels 16x16", "family": "pixels", "task": t, "seed": 0,
+        results.append({"row": PIXELS_ROW, "family": "pixels", "task": t, "seed": 0,
                         "train_frames": len(frames["train"]), **probe_scores(feats, targets)})
     for row in rows:
         for seed in (seeds if row.randomize else seeds[:1]):
@@ -281,8 +283,8 @@ def figure(summary: dict, pairs: list[tuple[str, str]], path) -> None:
     rd = [np.nanmean(list(summary[b].values())) for _, b in pairs]
     ax.bar(xs - 0.2, tr, 0.4, label="pretrained here")
     ax.bar(xs + 0.2, rd, 0.4, label="random twin")
-    if "raw pixels 16x16" in summary:
-        ax.axhline(np.nanmean(list(summary["raw pixels 16x16"].values())), color="k", ls="--", lw=1, label="raw pixels")
+    if PIXELS_ROW in summary:
+        ax.axhline(np.nanmean(list(summary[PIXELS_ROW].values())), color="k", ls="--", lw=1, label="raw pixels")
     ax.set_xticks(xs, [a.replace(" small", "").split(" (")[0] for a, _ in pairs], fontsize=8)
     ax.set_ylabel("held-out R$^2$ (qpos), mean over tasks")
     ax.set_title("Linear probes: small backbones vs their random twins (not paper models)", fontsize=9)

@@ -41,8 +41,8 @@ SKIP = {
                           "each recipe for a few steps",
     "bench pretrain siglip-small": "trains siglip-small (about 6 min on 2 cores); tests/test_pretraining.py runs "
                                    "`bench pretrain NAME --steps N --out DIR` end to end on a toy pool",
-    "bench probe": "probes 25 representations on 12 tasks (about 20 min on 2 cores); tests/test_pretraining.py checks the "
-                   "probe on a known linear map",
+    "bench probe": "probes 25 representations on 12 tasks (about 20 min on 2 cores); tests/test_pretraining.py "
+                   "checks the probe on a known linear map",
 }
 #: Placeholder -> value ("{tmp}": a fresh empty folder).  DIR is the default, the clone's own results/: its
 #: committed records are what a fresh clone's `bench run` finds (training is run by `bench eval --retrain`).

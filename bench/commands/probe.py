@@ -89,14 +89,16 @@ def with_weights(prof, given: list[str], rows, out):
 CSV_FIELDS = ["row", "family", "task", "seed", "dims", "train_frames", "r2", "val_r2", "alpha"]
 
 
-def kept_results(out, rows, encoders: list[str], header: dict) -> list[dict]:
-    """``--update``: the results of ``out``'s table for every row whose encoder is not in ``encoders`` (raw pixels
-    are always re-probed: they are cheap); UserError, before any work, when the folder holds no table, one made
-    with other tasks, seeds, frame count or profile than ``header``, or one lacking a kept row."""
+def kept_results(out, rows, encoders: list[str], header: dict) -> tuple[list[dict], dict]:
+    """``--update``: (the results of ``out``'s table for every row whose encoder is not in ``encoders``, its
+    probe.json); raw pixels are always re-probed: they are cheap.  UserError, before any work, when the folder
+    holds no table, one made with other tasks, seeds, frame count or profile than ``header``, or one with other
+    rows than ``rows``."""
     import csv
     import json
 
     from bench.errors import UserError
+    from bench.probe import PIXELS_ROW
 
     probed = sorted({r.encoder for r in rows})
     unknown = [e for e in encoders if e not in probed]
@@ -113,11 +115,11 @@ def kept_results(out, rows, encoders: list[str], header: dict) -> list[dict]:
             raise UserError(f"--update: {out}'s table does not record its {key} (made by an older bench probe)",
                             "run the full command (without --update) once to remake it")
         if made[key] != header[key]:
-            raise UserError(f"--update: {out}'s table has {key} {made.get(key)!r}, this command {header[key]!r}",
+            raise UserError(f"--update: {out}'s table has {key} {made[key]!r}, this command {header[key]!r}",
                             "give the flags of the table's own Regenerate line (probe.md's caption), plus --update")
     with table.open(newline="") as f:
         stored = list(csv.DictReader(f))
-    extra = sorted({r["row"] for r in stored} - {r.label for r in rows} - {"raw pixels 16x16"})
+    extra = sorted({r["row"] for r in stored} - {r.label for r in rows} - {PIXELS_ROW})
     if extra:
         raise UserError(f"--update: {out}'s table has rows this command does not probe: {', '.join(extra)}",
                         "give the --rows of the table's own Regenerate line (probe.md's caption)")
@@ -129,7 +131,7 @@ def kept_results(out, rows, encoders: list[str], header: dict) -> list[dict]:
     if missing:
         raise UserError(f"--update: {out}'s table lacks rows {', '.join(missing)}",
                         "run the full command (without --update) to make every row")
-    return kept
+    return kept, made
 
 
 def output_folder(rows: list[str], out: str | None):
@@ -146,7 +148,6 @@ def output_folder(rows: list[str], out: str | None):
 def run(args) -> int:
     import csv
     import io
-    import json
     from pathlib import Path
 
     import torch
@@ -210,13 +211,14 @@ def run(args) -> int:
 
     out = check_writable_dir(output_folder(asked, args.out), "--out")
     header = {"profile": prof.name, "tasks": tasks, "seeds": list(seeds), "train_frames": train_frames or "all"}
-    update = name_list(args.update, "--update", "encoder", "siglip,clip") if args.update is not None else None
-    kept = kept_results(out, rows, update, header) if update else []
+    update = name_list(args.update, "--update", "encoder", "siglip,clip")
+    kept, previous = kept_results(out, rows, update, header) if update else ([], {})
     torch.set_num_threads(max(1, torch.get_num_threads()))
     fresh = probe.run_probes([r for r in rows if not update or r.encoder in update], tasks, prof, seeds,
                              progress=lambda m: print(m, flush=True), train_frames=train_frames)
-    order = ["raw pixels 16x16"] + [r.label for r in rows]  # the full command's row order
-    results = sorted(fresh + kept, key=lambda r: order.index(r["row"]))
+    # the full command's row order
+    rank = {label: i for i, label in enumerate([probe.PIXELS_ROW] + [r.label for r in rows])}
+    results = sorted(fresh + kept, key=lambda r: rank[r["row"]])
     summary = probe.summarise(results, tasks)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
@@ -243,7 +245,6 @@ def run(args) -> int:
     pairs = [p for p in probe.PAIRS if p[0] in summary and p[1] in summary]
     if pairs:
         probe.figure(summary, pairs, out / "probe.png")
-    previous = json.loads((out / "probe.json").read_text()) if update else {}
     write_json(out / "probe.json", {**header, "summary": summary, "weights": given, "git_commit": git_commit(),
                                     "versions": package_versions(), "machine": machine(), "protocol": probe.__doc__,
                                     # --update: the rows this write measured; the kept rows' own provenance
